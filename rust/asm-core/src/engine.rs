@@ -1,0 +1,1146 @@
+//! The event-driven ASM engine, written once for D = 2 and D = 3.
+//!
+//! Between events the contact network is fixed and the system moves on the constraint
+//! manifold (every contact at exactly touching distance) with the velocities of the exact
+//! solve: a Heun step, then a Gauss–Newton projection back onto the manifold. A step ends at
+//! the earliest collision of an approaching pair, force zero-crossing of a contact, or the
+//! accuracy bound; events are located to a tolerance and resolved one at a time with the
+//! LCP $f = \arg\min_{f \ge 0} \tfrac12 f^\top N f + f^\top (\gamma + \kappa r)$.
+
+use nalgebra::SVector;
+
+use crate::broadphase::{min_image, BroadPhase, Dim, LeBox};
+use crate::error::{AsmError, Result};
+use crate::params::{Accuracy, Ensemble};
+use crate::solver::NMatrix;
+
+/// A D-vector.
+pub type Vect<const D: usize> = SVector<f64, D>;
+
+/// What happened at an event.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EventKind {
+    /// An approaching pair reached contact.
+    Collision,
+    /// A contact opened between collisions (its force decayed to zero).
+    Opening,
+}
+
+/// One event, with the linear-response observables of DESIGN §2 for collisions.
+#[derive(Clone, Debug)]
+pub struct Event {
+    /// Collision or opening.
+    pub kind: EventKind,
+    /// Strain at the event.
+    pub strain: f64,
+    /// First particle of the pair.
+    pub i: u32,
+    /// Second particle of the pair.
+    pub k: u32,
+    /// Relative radial velocity just before contact (negative: approaching). NaN for openings.
+    pub v_coll: f64,
+    /// Force of the new contact in the linear response, $-\Omega_v v_{coll}$. NaN for openings.
+    pub f_coll: f64,
+    /// $\Omega_v = \langle\alpha|N_a^{-1}|\alpha\rangle$. NaN for openings.
+    pub omega_v: f64,
+    /// $\Omega_c = |\Delta f|^2 / f_{coll}^2$. NaN for openings.
+    pub omega_c: f64,
+    /// Jump of the shear stress in the linear response, $-\langle\gamma|\Delta f\rangle/\Omega$.
+    pub delta_sigma: f64,
+    /// Contacts opened by this collision: (i, k, force just before the collision).
+    pub opened: Vec<(u32, u32, f64)>,
+}
+
+/// Work counters, for tests (what was computed) and benchmarks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Stats {
+    /// Collisions resolved.
+    pub collisions: u64,
+    /// Contacts opened, at collisions or between them.
+    pub openings: u64,
+    /// Accepted integration steps.
+    pub steps: u64,
+    /// Trial steps rejected while locating events.
+    pub rejected_steps: u64,
+    /// Iterations of the active-set LCP solver.
+    pub lcp_iterations: u64,
+    /// Neighbour-list rebuilds.
+    pub neighbour_rebuilds: u64,
+    /// Symbolic factorisations of N.
+    pub symbolic: u64,
+    /// Numeric factorisations of N.
+    pub numeric: u64,
+    /// Pairs of triangular solves with a factor of N.
+    pub solves: u64,
+}
+
+/// Geometry of a list of pairs at given positions.
+#[derive(Clone, Debug, Default)]
+struct Geometry {
+    /// Unit normals, flat, D per pair.
+    normals: Vec<f64>,
+    /// Centre distances $r_c$.
+    r: Vec<f64>,
+    /// Affine strain rates $\gamma_c = r_c n_{cx} n_{cy}$.
+    gamma: Vec<f64>,
+    /// Gaps $h_c$.
+    gap: Vec<f64>,
+}
+
+/// A candidate end of step.
+struct Trial<const D: usize> {
+    pos: Vec<Vect<D>>,
+    bx: LeBox,
+    geo: Geometry,
+    forces: Vec<f64>,
+    kappa: f64,
+    vna: Vec<Vect<D>>,
+    /// Non-affine displacement of each particle over the step.
+    du: Vec<Vect<D>>,
+}
+
+struct NeighbourList<const D: usize> {
+    pairs: Vec<(u32, u32)>,
+    /// Non-affine displacement since the build.
+    u: Vec<Vect<D>>,
+    /// Accumulated affine strain magnitude since the build (shear + |dilation|).
+    affine: f64,
+    valid: bool,
+}
+
+const CACHE: usize = 4;
+
+/// One ASM system: particles, box, ensemble, current contact network and its exact solution.
+pub struct Simulation<const D: usize> {
+    pos: Vec<Vect<D>>,
+    radii: Vec<f64>,
+    bx: LeBox,
+    strain: f64,
+    ensemble: Ensemble,
+    acc: Accuracy,
+    mean_diameter: f64,
+    contacts: Vec<(u32, u32)>,
+    geo: Geometry,
+    forces: Vec<f64>,
+    kappa: f64,
+    vna: Vec<Vect<D>>,
+    cache: Vec<(NMatrix, u64)>,
+    evicted: Stats,
+    epoch: u64,
+    nlist: NeighbourList<D>,
+    events: Vec<Event>,
+    stats: Stats,
+}
+
+impl<const D: usize> Simulation<D>
+where
+    Dim<D>: BroadPhase,
+{
+    /// A simulation of an explicit configuration. Touching pairs (|gap| below 1e-9 mean
+    /// diameters) form the initial contact candidates; overlaps beyond that are an error.
+    pub fn from_state(
+        positions: Vec<[f64; D]>,
+        radii: Vec<f64>,
+        box_length: f64,
+        lees_edwards_offset: f64,
+        ensemble: Ensemble,
+        accuracy: Accuracy,
+    ) -> Result<Self> {
+        let n = positions.len();
+        if n == 0 {
+            return Err(AsmError::invalid(
+                "positions",
+                "an empty array",
+                "at least one particle",
+            ));
+        }
+        if radii.len() != n {
+            return Err(AsmError::invalid(
+                "radii",
+                format!("length {}", radii.len()),
+                &format!("length {n}, one radius per particle"),
+            ));
+        }
+        for (i, &a) in radii.iter().enumerate() {
+            if !(a.is_finite() && a > 0.0) {
+                return Err(AsmError::invalid(
+                    &format!("radii[{i}]"),
+                    a,
+                    "a finite number > 0",
+                ));
+            }
+        }
+        if !(box_length.is_finite() && box_length > 0.0) {
+            return Err(AsmError::invalid(
+                "box_length",
+                box_length,
+                "a finite number > 0",
+            ));
+        }
+        if !lees_edwards_offset.is_finite() {
+            return Err(AsmError::invalid(
+                "lees_edwards_offset",
+                lees_edwards_offset,
+                "a finite number",
+            ));
+        }
+        for (i, p) in positions.iter().enumerate() {
+            for (x, v) in p.iter().enumerate() {
+                if !v.is_finite() {
+                    return Err(AsmError::invalid(
+                        &format!("positions[{i}, {x}]"),
+                        v,
+                        "a finite number",
+                    ));
+                }
+            }
+        }
+        ensemble.validate()?;
+        accuracy.validate()?;
+        let mean_diameter = 2.0 * radii.iter().sum::<f64>() / n as f64;
+        let amax = radii.iter().cloned().fold(0.0, f64::max);
+        let r_cut = 2.0 * amax + accuracy.skin * mean_diameter;
+        if box_length <= 2.0 * r_cut {
+            return Err(AsmError::invalid(
+                "box_length",
+                box_length,
+                &format!(
+                    "> {:.6} (twice the largest diameter plus skin)",
+                    2.0 * r_cut
+                ),
+            ));
+        }
+        let mut sim = Simulation {
+            pos: positions.into_iter().map(Vect::<D>::from).collect(),
+            radii,
+            bx: LeBox {
+                length: box_length,
+                offset: lees_edwards_offset,
+            },
+            strain: 0.0,
+            ensemble,
+            acc: accuracy,
+            mean_diameter,
+            contacts: Vec::new(),
+            geo: Geometry::default(),
+            forces: Vec::new(),
+            kappa: 0.0,
+            vna: vec![Vect::<D>::zeros(); n],
+            cache: Vec::new(),
+            evicted: Stats::default(),
+            epoch: 0,
+            nlist: NeighbourList {
+                pairs: Vec::new(),
+                u: vec![Vect::<D>::zeros(); n],
+                affine: 0.0,
+                valid: false,
+            },
+            events: Vec::new(),
+            stats: Stats::default(),
+        };
+        sim.wrap_all();
+        sim.rebuild_neighbours();
+        // initial contacts: every touching pair is a candidate of the LCP
+        let tol = 1e-9 * mean_diameter;
+        let pairs = sim.nlist.pairs.clone();
+        let geo = sim.geometry(&sim.pos, sim.bx, &pairs);
+        let mut cand = Vec::new();
+        for (j, &h) in geo.gap.iter().enumerate() {
+            if h < -tol {
+                let (i, k) = pairs[j];
+                return Err(AsmError::Overlap {
+                    i: i as usize,
+                    k: k as usize,
+                    gap: h / mean_diameter,
+                });
+            }
+            if h <= tol {
+                cand.push(pairs[j]);
+            }
+        }
+        let (f0, a0) = (vec![0.0; cand.len()], vec![true; cand.len()]);
+        sim.solve_lcp(cand, f0, a0)?;
+        sim.settle()?;
+        Ok(sim)
+    }
+
+    // ------------------------------------------------------------------ state access
+
+    /// Number of particles.
+    pub fn n(&self) -> usize {
+        self.pos.len()
+    }
+    /// Accumulated strain.
+    pub fn strain(&self) -> f64 {
+        self.strain
+    }
+    /// Positions, wrapped into the box.
+    pub fn positions(&self) -> Vec<[f64; D]> {
+        self.pos.iter().map(|p| (*p).into()).collect()
+    }
+    /// Radii.
+    pub fn radii(&self) -> &[f64] {
+        &self.radii
+    }
+    /// Box side L.
+    pub fn box_length(&self) -> f64 {
+        self.bx.length
+    }
+    /// Lees–Edwards offset δx in [0, L).
+    pub fn lees_edwards_offset(&self) -> f64 {
+        self.bx.offset
+    }
+    /// Ensemble.
+    pub fn ensemble(&self) -> Ensemble {
+        self.ensemble
+    }
+    /// Accuracy settings.
+    pub fn accuracy(&self) -> Accuracy {
+        self.acc
+    }
+    /// Contacts (i, k), sorted; the normal points from i to the minimum image of k.
+    pub fn contacts(&self) -> &[(u32, u32)] {
+        &self.contacts
+    }
+    /// Contact forces, in the order of [`Simulation::contacts`].
+    pub fn forces(&self) -> &[f64] {
+        &self.forces
+    }
+    /// Contact normals, flat, D per contact.
+    pub fn normals(&self) -> &[f64] {
+        &self.geo.normals
+    }
+    /// Dilation rate κ (0 at constant volume).
+    pub fn dilation_rate(&self) -> f64 {
+        self.kappa
+    }
+    /// Non-affine velocities $V - V^f = S^\top f$.
+    pub fn nonaffine_velocities(&self) -> Vec<[f64; D]> {
+        self.vna.iter().map(|v| (*v).into()).collect()
+    }
+    /// Velocities $V = V^f + S^\top f$.
+    pub fn velocities(&self) -> Vec<[f64; D]> {
+        self.pos
+            .iter()
+            .zip(&self.vna)
+            .map(|(p, v)| (self.vf(p, self.kappa) + v).into())
+            .collect()
+    }
+    /// Volume Ω = L^D.
+    pub fn volume(&self) -> f64 {
+        self.bx.length.powi(D as i32)
+    }
+    /// Pressure $p = \langle r|f\rangle / (D\Omega)$.
+    pub fn pressure(&self) -> f64 {
+        let s: f64 = self
+            .geo
+            .r
+            .iter()
+            .zip(&self.forces)
+            .map(|(r, f)| r * f)
+            .sum();
+        s / (D as f64 * self.volume())
+    }
+    /// Shear stress $\sigma = -\langle\gamma|f\rangle / \Omega$.
+    pub fn shear_stress(&self) -> f64 {
+        let s: f64 = self
+            .geo
+            .gamma
+            .iter()
+            .zip(&self.forces)
+            .map(|(g, f)| g * f)
+            .sum();
+        -s / self.volume()
+    }
+    /// Packing fraction.
+    pub fn packing_fraction(&self) -> f64 {
+        let unit = if D == 2 {
+            std::f64::consts::PI
+        } else {
+            4.0 / 3.0 * std::f64::consts::PI
+        };
+        self.radii
+            .iter()
+            .map(|a| unit * a.powi(D as i32))
+            .sum::<f64>()
+            / self.volume()
+    }
+    /// Events so far.
+    pub fn events(&self) -> &[Event] {
+        &self.events
+    }
+    /// Work counters.
+    pub fn stats(&self) -> Stats {
+        let mut s = self.stats;
+        s.symbolic = self.evicted.symbolic;
+        s.numeric = self.evicted.numeric;
+        s.solves = self.evicted.solves;
+        for (m, _) in &self.cache {
+            s.symbolic += m.n_symbolic;
+            s.numeric += m.n_numeric;
+            s.solves += m.n_solves;
+        }
+        s
+    }
+    /// Gaps of the current contacts (≈ 0 up to the projection tolerance).
+    pub fn contact_gaps(&self) -> &[f64] {
+        &self.geo.gap
+    }
+    /// Constraint matrix S as triplets (row = contact, column = particle*D + axis, value).
+    pub fn constraint_triplets(&self) -> Vec<(usize, usize, f64)> {
+        let mut t = Vec::with_capacity(self.contacts.len() * 2 * D);
+        for (c, &(i, k)) in self.contacts.iter().enumerate() {
+            let n = &self.geo.normals[c * D..c * D + D];
+            for x in 0..D {
+                t.push((c, i as usize * D + x, -n[x]));
+            }
+            for x in 0..D {
+                t.push((c, k as usize * D + x, n[x]));
+            }
+        }
+        t
+    }
+    /// Switches the ensemble (e.g. from compression to constant volume) and re-solves.
+    pub fn set_ensemble(&mut self, ensemble: Ensemble) -> Result<()> {
+        ensemble.validate()?;
+        self.ensemble = ensemble;
+        let cand = self.contacts.clone();
+        let f0 = self.forces.iter().map(|f| f.max(0.0)).collect();
+        self.solve_lcp(cand, f0, vec![true; self.contacts.len()])?;
+        self.settle()
+    }
+
+    // ------------------------------------------------------------------ geometry
+
+    fn vf(&self, p: &Vect<D>, kappa: f64) -> Vect<D> {
+        let mut v = p * kappa;
+        v[0] += p[1];
+        v
+    }
+
+    fn separation(pos: &[Vect<D>], bx: LeBox, i: u32, k: u32) -> Vect<D> {
+        let mut d: [f64; D] = (pos[k as usize] - pos[i as usize]).into();
+        min_image(&mut d, bx);
+        Vect::<D>::from(d)
+    }
+
+    fn geometry(&self, pos: &[Vect<D>], bx: LeBox, pairs: &[(u32, u32)]) -> Geometry {
+        let m = pairs.len();
+        let mut g = Geometry {
+            normals: Vec::with_capacity(m * D),
+            r: Vec::with_capacity(m),
+            gamma: Vec::with_capacity(m),
+            gap: Vec::with_capacity(m),
+        };
+        for &(i, k) in pairs {
+            let d = Self::separation(pos, bx, i, k);
+            let r = d.norm();
+            g.normals.extend((d / r).iter());
+            g.r.push(r);
+            g.gamma.push(d[0] * d[1] / r);
+            g.gap
+                .push(r - self.radii[i as usize] - self.radii[k as usize]);
+        }
+        g
+    }
+
+    /// Relative radial velocity of pair (i, k) with separation `d` (positive: separating).
+    fn radial_velocity(&self, d: &Vect<D>, vna: &[Vect<D>], kappa: f64, i: u32, k: u32) -> f64 {
+        let r = d.norm();
+        let rel = self.vf(d, kappa) + vna[k as usize] - vna[i as usize];
+        rel.dot(d) / r
+    }
+
+    fn vna_of(&self, pairs: &[(u32, u32)], normals: &[f64], f: &[f64]) -> Vec<Vect<D>> {
+        let mut v = vec![Vect::<D>::zeros(); self.pos.len()];
+        for (c, &(i, k)) in pairs.iter().enumerate() {
+            let n = Vect::<D>::from_column_slice(&normals[c * D..c * D + D]);
+            v[k as usize] += n * f[c];
+            v[i as usize] -= n * f[c];
+        }
+        v
+    }
+
+    fn wrap(bx: LeBox, p: &mut Vect<D>) {
+        let l = bx.length;
+        let ny = (p[1] / l).floor();
+        if ny != 0.0 {
+            p[1] -= ny * l;
+            p[0] -= ny * bx.offset;
+        }
+        for x in 0..D {
+            if x != 1 {
+                p[x] = p[x].rem_euclid(l);
+            }
+            if p[x] >= l {
+                p[x] = 0.0;
+            }
+        }
+    }
+
+    fn wrap_all(&mut self) {
+        self.bx.offset = self.bx.offset.rem_euclid(self.bx.length);
+        let bx = self.bx;
+        for p in &mut self.pos {
+            Self::wrap(bx, p);
+        }
+    }
+
+    // ------------------------------------------------------------------ linear algebra
+
+    /// Index of the cached factor of N for `pairs`, creating it (symbolic analysis) if needed.
+    fn nmat(&mut self, pairs: &[(u32, u32)]) -> usize {
+        if let Some(j) = self.cache.iter().position(|(m, _)| m.pairs() == pairs) {
+            return j;
+        }
+        if self.cache.len() == CACHE {
+            let (m, _) = self.cache.remove(0);
+            self.evicted.symbolic += m.n_symbolic;
+            self.evicted.numeric += m.n_numeric;
+            self.evicted.solves += m.n_solves;
+        }
+        self.cache
+            .push((NMatrix::new(pairs, self.pos.len()), u64::MAX));
+        self.cache.len() - 1
+    }
+
+    /// Factor of N for `pairs` at the geometry `geo` (numeric factorisation unless it is
+    /// already done for this epoch of positions).
+    fn factor(&mut self, pairs: &[(u32, u32)], geo: &Geometry, epoch: u64) -> usize {
+        let j = self.nmat(pairs);
+        if self.cache[j].1 != epoch {
+            self.cache[j].0.factor(&geo.normals, D);
+            self.cache[j].1 = epoch;
+        }
+        j
+    }
+
+    /// Forces and κ on a fixed contact set with factor `j`: $f = -N^{-1}(\gamma + \kappa r)$,
+    /// κ from the ensemble (DESIGN §1 for constant pressure, capped while dilute).
+    fn forces_on(&mut self, j: usize, geo: &Geometry, volume: f64) -> (Vec<f64>, f64) {
+        let m = geo.r.len();
+        let nm = &mut self.cache[j].0;
+        match self.ensemble {
+            Ensemble::Volume | Ensemble::Compress { .. } => {
+                let kappa = match self.ensemble {
+                    Ensemble::Compress { rate } => -rate,
+                    _ => 0.0,
+                };
+                let mut f: Vec<f64> = (0..m).map(|c| -(geo.gamma[c] + kappa * geo.r[c])).collect();
+                nm.solve_in_place(&mut f);
+                (f, kappa)
+            }
+            Ensemble::Pressure {
+                target,
+                max_compression_rate,
+            } => {
+                if m == 0 {
+                    return (Vec::new(), -max_compression_rate);
+                }
+                let mut u = geo.gamma.clone();
+                nm.solve_in_place(&mut u);
+                let mut w = geo.r.clone();
+                nm.solve_in_place(&mut w);
+                let ru: f64 = geo.r.iter().zip(&u).map(|(a, b)| a * b).sum();
+                let rw: f64 = geo.r.iter().zip(&w).map(|(a, b)| a * b).sum();
+                let mut kappa = -(target * D as f64 * volume + ru) / rw;
+                if !kappa.is_finite() || kappa < -max_compression_rate {
+                    kappa = -max_compression_rate;
+                }
+                let f = u.iter().zip(&w).map(|(u, w)| -(u + kappa * w)).collect();
+                (f, kappa)
+            }
+        }
+    }
+
+    /// Solves the LCP over the candidate pairs `cand` (sorted) by the Lawson–Hanson active-set
+    /// method, warm-started from the feasible forces `f0` (≥ 0) on the candidates marked in
+    /// `active0`, and makes the result the current state. Returns the candidates that did not
+    /// end active.
+    fn solve_lcp(
+        &mut self,
+        cand: Vec<(u32, u32)>,
+        f0: Vec<f64>,
+        active0: Vec<bool>,
+    ) -> Result<Vec<usize>> {
+        let geo = self.geometry(&self.pos, self.bx, &cand);
+        let volume = self.volume();
+        let epoch = self.epoch;
+        let m = cand.len();
+        let mut f = f0;
+        let mut active = active0;
+        let max_iter = 10 * m + 100;
+        let mut iter = 0;
+        let vscale = 1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        loop {
+            // inner loop: the unconstrained solve on the active set, ratio test toward it
+            let (z_full, kappa) = loop {
+                iter += 1;
+                if iter > max_iter {
+                    return Err(AsmError::Numerical {
+                        strain: self.strain,
+                        what: format!("active-set LCP did not converge in {max_iter} iterations"),
+                    });
+                }
+                let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
+                let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
+                let sub = subset(&geo, &idx, D);
+                let j = self.factor(&pairs, &sub, epoch);
+                let (z, kappa) = self.forces_on(j, &sub, volume);
+                let mut z_full = vec![0.0; m];
+                for (a, &c) in idx.iter().enumerate() {
+                    z_full[c] = z[a];
+                }
+                if idx.iter().all(|&c| z_full[c] > 0.0) {
+                    break (z_full, kappa);
+                }
+                let mut alpha = 1.0;
+                let mut arg = usize::MAX;
+                for &c in &idx {
+                    if z_full[c] <= 0.0 {
+                        let a = f[c] / (f[c] - z_full[c]);
+                        if a < alpha || arg == usize::MAX {
+                            alpha = a.min(alpha);
+                            arg = c;
+                        }
+                    }
+                }
+                for &c in &idx {
+                    f[c] += alpha * (z_full[c] - f[c]);
+                    if c == arg || f[c] <= 0.0 {
+                        f[c] = 0.0;
+                        active[c] = false;
+                    }
+                }
+            };
+            f = z_full;
+            // outer loop: add the inactive candidate that approaches most
+            let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
+            let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
+            let sub = subset(&geo, &idx, D);
+            let fa: Vec<f64> = idx.iter().map(|&c| f[c]).collect();
+            let vna = self.vna_of(&pairs, &sub.normals, &fa);
+            let mut worst = (-1e-11 * vscale, usize::MAX);
+            for c in (0..m).filter(|&c| !active[c]) {
+                let (i, k) = cand[c];
+                let d = Self::separation(&self.pos, self.bx, i, k);
+                let w = self.radial_velocity(&d, &vna, kappa, i, k);
+                if w < worst.0 {
+                    worst = (w, c);
+                }
+            }
+            self.stats.lcp_iterations += 1;
+            if worst.1 == usize::MAX {
+                self.contacts = pairs;
+                self.geo = sub;
+                self.forces = fa;
+                self.kappa = kappa;
+                self.vna = vna;
+                return Ok((0..m).filter(|&c| !active[c]).collect());
+            }
+            active[worst.1] = true;
+        }
+    }
+
+    /// Projects the current contacts onto touching distance and re-solves on the same network.
+    fn settle(&mut self) -> Result<()> {
+        let mut pos = std::mem::take(&mut self.pos);
+        let mut du = vec![Vect::<D>::zeros(); pos.len()];
+        let pairs = self.contacts.clone();
+        let bx = self.bx;
+        self.project(&mut pos, bx, &pairs, &mut du)?;
+        self.pos = pos;
+        self.epoch += 1;
+        let geo = self.geometry(&self.pos, self.bx, &pairs);
+        let j = self.factor(&pairs, &geo, self.epoch);
+        let (f, kappa) = self.forces_on(j, &geo, self.volume());
+        self.vna = self.vna_of(&pairs, &geo.normals, &f);
+        self.geo = geo;
+        self.forces = f;
+        self.kappa = kappa;
+        Ok(())
+    }
+
+    /// Gauss–Newton projection of `pos` onto $h_c = 0$ for `pairs`: $N\lambda = -h$,
+    /// $R \mathrel{+}= S^\top\lambda$. Adds the moves to `du`.
+    fn project(
+        &mut self,
+        pos: &mut [Vect<D>],
+        bx: LeBox,
+        pairs: &[(u32, u32)],
+        du: &mut [Vect<D>],
+    ) -> Result<()> {
+        if pairs.is_empty() {
+            return Ok(());
+        }
+        let tol = self.acc.projection_tol * self.mean_diameter;
+        for it in 0..12 {
+            let geo = self.geometry(pos, bx, pairs);
+            let hmax = geo.gap.iter().fold(0.0f64, |a, h| a.max(h.abs()));
+            if hmax <= tol {
+                return Ok(());
+            }
+            // the first iteration reuses the last factor (a nearby Jacobian), later ones refactor
+            let j = self.nmat(pairs);
+            if it > 0 || self.cache[j].1 == u64::MAX {
+                self.epoch += 1;
+                self.factor(pairs, &geo, self.epoch);
+            }
+            let mut lam: Vec<f64> = geo.gap.iter().map(|h| -h).collect();
+            self.cache[j].0.solve_in_place(&mut lam);
+            for (c, &(i, k)) in pairs.iter().enumerate() {
+                let n = Vect::<D>::from_column_slice(&geo.normals[c * D..c * D + D]) * lam[c];
+                pos[k as usize] += n;
+                pos[i as usize] -= n;
+                du[k as usize] += n;
+                du[i as usize] -= n;
+            }
+        }
+        let geo = self.geometry(pos, bx, pairs);
+        let hmax = geo.gap.iter().fold(0.0f64, |a, h| a.max(h.abs()));
+        if hmax <= tol.max(1e-12 * self.mean_diameter) {
+            return Ok(());
+        }
+        Err(AsmError::Numerical {
+            strain: self.strain,
+            what: format!("projection onto the contact manifold stalled at |h| = {hmax:.3e}"),
+        })
+    }
+
+    // ------------------------------------------------------------------ integration
+
+    /// One Heun step of size `dt` on the current network, projected onto the manifold.
+    fn integrate(&mut self, dt: f64) -> Result<Trial<D>> {
+        let pairs = self.contacts.clone();
+        let k0 = self.kappa;
+        let b0 = self.bx;
+        let (l0, o0) = (b0.length, b0.offset);
+        let v0: Vec<Vect<D>> = self
+            .pos
+            .iter()
+            .zip(&self.vna)
+            .map(|(p, v)| self.vf(p, k0) + v)
+            .collect();
+        let pos_s: Vec<Vect<D>> = self.pos.iter().zip(&v0).map(|(p, v)| p + v * dt).collect();
+        let bx_s = LeBox {
+            length: l0 + dt * k0 * l0,
+            offset: o0 + dt * (l0 + k0 * o0),
+        };
+        self.epoch += 1;
+        let geo_s = self.geometry(&pos_s, bx_s, &pairs);
+        let j = self.factor(&pairs, &geo_s, self.epoch);
+        let vol_s = bx_s.length.powi(D as i32);
+        let (f_s, k_s) = self.forces_on(j, &geo_s, vol_s);
+        let vna_s = self.vna_of(&pairs, &geo_s.normals, &f_s);
+        let mut pos1 = Vec::with_capacity(self.pos.len());
+        let mut du = Vec::with_capacity(self.pos.len());
+        for a in 0..self.pos.len() {
+            let v_s = self.vf(&pos_s[a], k_s) + vna_s[a];
+            pos1.push(self.pos[a] + (v0[a] + v_s) * (0.5 * dt));
+            du.push((self.vna[a] + vna_s[a]) * (0.5 * dt));
+        }
+        let bx1 = LeBox {
+            length: l0 + 0.5 * dt * (k0 * l0 + k_s * bx_s.length),
+            offset: o0 + 0.5 * dt * ((l0 + k0 * o0) + (bx_s.length + k_s * bx_s.offset)),
+        };
+        self.project(&mut pos1, bx1, &pairs, &mut du)?;
+        self.epoch += 1;
+        let geo1 = self.geometry(&pos1, bx1, &pairs);
+        let j = self.factor(&pairs, &geo1, self.epoch);
+        let (f1, k1) = self.forces_on(j, &geo1, bx1.length.powi(D as i32));
+        let vna1 = self.vna_of(&pairs, &geo1.normals, &f1);
+        Ok(Trial {
+            pos: pos1,
+            bx: bx1,
+            geo: geo1,
+            forces: f1,
+            kappa: k1,
+            vna: vna1,
+            du,
+        })
+    }
+
+    fn is_contact(&self, p: (u32, u32)) -> bool {
+        self.contacts.binary_search(&p).is_ok()
+    }
+
+    fn rebuild_neighbours(&mut self) {
+        let flat: Vec<f64> = self
+            .pos
+            .iter()
+            .flat_map(|p| p.iter().cloned().collect::<Vec<_>>())
+            .collect();
+        self.nlist.pairs = <Dim<D> as BroadPhase>::candidate_pairs_cells(
+            &flat,
+            &self.radii,
+            self.acc.skin * self.mean_diameter,
+            self.bx,
+        );
+        self.nlist
+            .u
+            .iter_mut()
+            .for_each(|u| *u = Vect::<D>::zeros());
+        self.nlist.affine = 0.0;
+        self.nlist.valid = true;
+        self.stats.neighbour_rebuilds += 1;
+    }
+
+    /// Part of the skin still unused: pairs outside the list cannot have closed more than this.
+    fn skin_budget(&self) -> f64 {
+        let umax = self.nlist.u.iter().map(|u| u.norm()).fold(0.0, f64::max);
+        let amax = self.radii.iter().cloned().fold(0.0, f64::max);
+        let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
+        0.9 * self.acc.skin * self.mean_diameter - (2.0 * umax + self.nlist.affine * r_cut)
+    }
+
+    /// Advances by `strain` (≥ 0), resolving every event on the way.
+    pub fn run(&mut self, strain: f64) -> Result<()> {
+        if !(strain.is_finite() && strain >= 0.0) {
+            return Err(AsmError::invalid("strain", strain, "a finite number >= 0"));
+        }
+        let target = self.strain + strain;
+        while self.strain < target {
+            let remaining = target - self.strain;
+            self.step(remaining, target)?;
+        }
+        Ok(())
+    }
+
+    /// Advances until the packing fraction reaches `phi` under the current (compressing) ensemble.
+    pub fn compress_to(&mut self, phi: f64, max_strain: f64) -> Result<()> {
+        let unit = self.packing_fraction() * self.volume();
+        let l_target = (unit / phi).powf(1.0 / D as f64);
+        let start = self.strain;
+        while self.bx.length > l_target * (1.0 + 1e-15) {
+            if self.strain - start > max_strain || self.pressure() > 1e9 {
+                return Err(AsmError::PackingFractionUnreachable {
+                    target: phi,
+                    reached: self.packing_fraction(),
+                });
+            }
+            // dt at which Heun's L(dt) = L0 (1 + κ dt + κ² dt²/2) reaches the target
+            let k = self.kappa.min(-1e-300);
+            let ratio = l_target / self.bx.length;
+            let disc = 1.0 - 2.0 * (1.0 - ratio);
+            let dt_hit = if disc > 0.0 {
+                (-1.0 + disc.sqrt()) / k
+            } else {
+                f64::INFINITY
+            };
+            let dt_hit = if dt_hit > 0.0 { dt_hit } else { f64::INFINITY };
+            let before = self.strain;
+            self.step(dt_hit.min(self.acc.max_step), f64::INFINITY)?;
+            if self.strain == before {
+                continue;
+            }
+            if (self.bx.length - l_target).abs() <= 1e-12 * l_target {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// Non-contact neighbour pairs: (pair, gap, radial velocity).
+    fn free_pairs(
+        &self,
+        pos: &[Vect<D>],
+        bx: LeBox,
+        vna: &[Vect<D>],
+        kappa: f64,
+    ) -> Vec<(u32, u32, f64, f64)> {
+        let mut out = Vec::with_capacity(self.nlist.pairs.len());
+        for &(i, k) in &self.nlist.pairs {
+            if self.is_contact((i, k)) {
+                continue;
+            }
+            let d = Self::separation(pos, bx, i, k);
+            let r = d.norm();
+            let h = r - self.radii[i as usize] - self.radii[k as usize];
+            let hd = self.radial_velocity(&d, vna, kappa, i, k);
+            out.push((i, k, h, hd));
+        }
+        out
+    }
+
+    /// One accepted step of at most `max_dt`, then the events at its end.
+    fn step(&mut self, max_dt: f64, _target: f64) -> Result<()> {
+        if std::env::var("ASM_DEBUG").is_ok() {
+            eprintln!(
+                "step strain={} max_dt={} contacts={:?} f={:?}",
+                self.strain, max_dt, self.contacts, self.forces
+            );
+        }
+        if !self.nlist.valid || self.skin_budget() < 0.3 * self.acc.skin * self.mean_diameter {
+            self.rebuild_neighbours();
+        }
+        let eh = self.acc.event_tol * self.mean_diameter;
+        let free0 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
+        // pending collisions at the current state
+        if self.has_collision(&free0) {
+            return self.resolve_events(&[]);
+        }
+        let vmax = self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        let amax = self.radii.iter().cloned().fold(0.0, f64::max);
+        let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
+        let kmax = match self.ensemble {
+            Ensemble::Pressure {
+                max_compression_rate,
+                ..
+            } => max_compression_rate,
+            Ensemble::Compress { rate } => rate,
+            Ensemble::Volume => 0.0,
+        };
+        let mut dt = max_dt.min(self.acc.max_step);
+        if vmax > 0.0 {
+            dt = dt.min(self.acc.max_displacement * self.mean_diameter / vmax);
+        }
+        dt = dt
+            .min(0.5 * self.skin_budget() / (3.0 * vmax + (1.0 + self.kappa.abs() + kmax) * r_cut));
+        for &(_, _, h, hd) in &free0 {
+            if hd < 0.0 {
+                dt = dt.min(h / -hd);
+            }
+        }
+        let dt_floor = 1e-15 * (1.0 + self.strain.abs());
+        dt = dt.max(dt_floor);
+        let ftol = self.acc.force_tol * self.force_scale();
+        let mut tries = 0;
+        let mut shortened_by = vec![false; self.contacts.len()];
+        let trial = loop {
+            let trial = self.integrate(dt)?;
+            let mut t_est = f64::INFINITY;
+            for (c, &f1) in trial.forces.iter().enumerate() {
+                if f1 < -ftol {
+                    shortened_by[c] = true;
+                    let f0 = self.forces[c];
+                    let t = if f0 > f1 {
+                        dt * f0 / (f0 - f1)
+                    } else {
+                        0.5 * dt
+                    };
+                    t_est = t_est.min(t);
+                }
+            }
+            for (a, &(i, k, h0, hd0)) in free0.iter().enumerate() {
+                let _ = a;
+                let d = Self::separation(&trial.pos, trial.bx, i, k);
+                let h1 = d.norm() - self.radii[i as usize] - self.radii[k as usize];
+                if h1 < -eh && h1 < h0 {
+                    let hd1 = self.radial_velocity(&d, &trial.vna, trial.kappa, i, k);
+                    t_est = t_est.min(hermite_first_root(h0, hd0, h1, hd1, dt));
+                }
+            }
+            if t_est == f64::INFINITY {
+                break trial;
+            }
+            self.stats.rejected_steps += 1;
+            tries += 1;
+            if tries > 60 {
+                return Err(AsmError::Numerical {
+                    strain: self.strain,
+                    what: "event location did not converge in 60 trial steps".into(),
+                });
+            }
+            // safeguarded: stay inside the interval, fall back to bisection when stagnant
+            let t_new = t_est.clamp(0.0, 0.999 * dt);
+            dt = if tries % 8 == 0 || t_new <= dt_floor {
+                0.5 * dt
+            } else {
+                t_new.max(dt_floor)
+            };
+        };
+        // accept; contacts whose force came down to zero open
+        let opening: Vec<usize> = (0..self.contacts.len())
+            .filter(|&c| {
+                trial.forces[c] <= ftol && (shortened_by[c] || trial.forces[c] < self.forces[c])
+            })
+            .collect();
+        self.pos = trial.pos;
+        self.bx = trial.bx;
+        self.geo = trial.geo;
+        self.forces = trial.forces;
+        self.nlist.affine += dt * (1.0 + self.kappa.abs().max(trial.kappa.abs()));
+        self.kappa = trial.kappa;
+        self.vna = trial.vna;
+        for (u, d) in self.nlist.u.iter_mut().zip(&trial.du) {
+            *u += d;
+        }
+        self.strain += dt;
+        self.stats.steps += 1;
+        self.wrap_all();
+        let free1 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
+        if !opening.is_empty() || self.has_collision(&free1) {
+            self.resolve_events(&opening)?;
+        }
+        Ok(())
+    }
+
+    fn force_scale(&self) -> f64 {
+        let m = self.forces.len().max(1) as f64;
+        (self.forces.iter().map(|f| f.abs()).sum::<f64>() / m).max(1e-300)
+    }
+
+    /// Relative radial velocity below which a touching pair is neither approaching nor separating.
+    fn velocity_tol(&self) -> f64 {
+        1e-12 * (1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max))
+    }
+
+    /// A free pair at (or within the tolerance of) contact and approaching.
+    fn is_colliding(&self, h: f64, hd: f64) -> bool {
+        h < self.acc.event_tol * self.mean_diameter && hd < -self.velocity_tol()
+    }
+
+    fn has_collision(&self, free: &[(u32, u32, f64, f64)]) -> bool {
+        free.iter().any(|&(_, _, h, hd)| self.is_colliding(h, hd))
+    }
+
+    /// Resolves, one at a time, the openings (contacts listed in `opening`, whose force came
+    /// down to zero) and then the collisions pending at the current state.
+    fn resolve_events(&mut self, opening: &[usize]) -> Result<()> {
+        if !opening.is_empty() {
+            let before = self.contacts.clone();
+            let mut f0: Vec<f64> = self.forces.iter().map(|f| f.max(0.0)).collect();
+            let mut a0 = vec![true; before.len()];
+            for &c in opening {
+                f0[c] = 0.0;
+                a0[c] = false;
+            }
+            let dropped = self.solve_lcp(before.clone(), f0, a0)?;
+            for c in dropped {
+                let (i, k) = before[c];
+                self.stats.openings += 1;
+                self.events.push(Event {
+                    kind: EventKind::Opening,
+                    strain: self.strain,
+                    i,
+                    k,
+                    v_coll: f64::NAN,
+                    f_coll: f64::NAN,
+                    omega_v: f64::NAN,
+                    omega_c: f64::NAN,
+                    delta_sigma: f64::NAN,
+                    opened: Vec::new(),
+                });
+            }
+            self.settle()?;
+        }
+        for _ in 0..(10 * self.pos.len() + 100) {
+            let free = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
+            // the most overlapping approaching pair first; ties by index (deterministic)
+            let next = free
+                .iter()
+                .filter(|&&(_, _, h, hd)| self.is_colliding(h, hd))
+                .min_by(|a, b| a.2.total_cmp(&b.2).then((a.0, a.1).cmp(&(b.0, b.1))));
+            let Some(&(i, k, _h, v_coll)) = next else {
+                return Ok(());
+            };
+            self.collide(i, k, v_coll)?;
+        }
+        Err(AsmError::Numerical {
+            strain: self.strain,
+            what: "too many simultaneous events".into(),
+        })
+    }
+
+    /// Resolves the collision of the pair (i, k) arriving at relative radial velocity `v_coll`.
+    fn collide(&mut self, i: u32, k: u32, v_coll: f64) -> Result<()> {
+        let mut cand = self.contacts.clone();
+        let at = cand.binary_search(&(i, k)).unwrap_err();
+        cand.insert(at, (i, k));
+        let mut f0 = self.forces.clone();
+        f0.insert(at, 0.0);
+        let before: Vec<((u32, u32), f64)> = self
+            .contacts
+            .iter()
+            .cloned()
+            .zip(self.forces.iter().cloned())
+            .collect();
+        // linear response on the network with every old contact kept (DESIGN §2)
+        let geo = self.geometry(&self.pos, self.bx, &cand);
+        let j = self.factor(&cand, &geo, self.epoch);
+        let mut x = vec![0.0; cand.len()];
+        x[at] = 1.0;
+        self.cache[j].0.solve_in_place(&mut x);
+        let omega_v = x[at];
+        let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
+        let f_coll = df[at];
+        let omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
+        let delta_sigma =
+            -geo.gamma.iter().zip(&df).map(|(g, d)| g * d).sum::<f64>() / self.volume();
+        // the real post-collision state
+        let a0 = vec![true; cand.len()];
+        self.solve_lcp(cand, f0, a0)?;
+        let opened: Vec<(u32, u32, f64)> = before
+            .iter()
+            .filter(|(p, _)| !self.is_contact(*p))
+            .map(|&((a, b), f)| (a, b, f))
+            .collect();
+        self.settle()?;
+        self.stats.collisions += 1;
+        self.stats.openings += opened.len() as u64;
+        self.events.push(Event {
+            kind: EventKind::Collision,
+            strain: self.strain,
+            i,
+            k,
+            v_coll,
+            f_coll,
+            omega_v,
+            omega_c,
+            delta_sigma,
+            opened,
+        });
+        Ok(())
+    }
+}
+
+fn subset(geo: &Geometry, idx: &[usize], d: usize) -> Geometry {
+    let mut g = Geometry::default();
+    for &c in idx {
+        g.normals.extend_from_slice(&geo.normals[c * d..c * d + d]);
+        g.r.push(geo.r[c]);
+        g.gamma.push(geo.gamma[c]);
+        g.gap.push(geo.gap[c]);
+    }
+    g
+}
+
+/// First root in (0, dt] of the cubic Hermite interpolant of a gap with values `h0`, `h1`
+/// and slopes `d0`, `d1` at the ends (h0 ≥ 0 > h1 assumed; falls back to the secant).
+fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64) -> f64 {
+    let p = |s: f64| {
+        let s2 = s * s;
+        let s3 = s2 * s;
+        (2.0 * s3 - 3.0 * s2 + 1.0) * h0
+            + (s3 - 2.0 * s2 + s) * dt * d0
+            + (-2.0 * s3 + 3.0 * s2) * h1
+            + (s3 - s2) * dt * d1
+    };
+    if h0 <= 0.0 {
+        return 0.0;
+    }
+    let n = 16;
+    let mut lo = 0.0;
+    let mut hi = 1.0;
+    for q in 1..=n {
+        let s = q as f64 / n as f64;
+        if p(s) < 0.0 {
+            hi = s;
+            lo = (q - 1) as f64 / n as f64;
+            break;
+        }
+    }
+    if p(hi) >= 0.0 {
+        return dt * h0 / (h0 - h1);
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if p(mid) >= 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    // land just past the root so that the event is inside its tolerance band
+    dt * hi
+}

@@ -1,0 +1,15 @@
+//! asm-core: the affine solvent model of dense suspensions near jamming — frictionless hard
+//! disks (D = 2) or spheres (D = 3) in a viscous solvent under simple shear, overdamped, with
+//! exact hard contacts. No Python here: the bindings live in the `asm-py` crate.
+#![warn(missing_docs)]
+
+pub mod broadphase;
+pub mod engine;
+pub mod error;
+pub mod params;
+pub mod solver;
+
+pub use broadphase::{BroadPhase, Dim, LeBox};
+pub use engine::{Event, EventKind, Simulation, Stats};
+pub use error::{AsmError, Result};
+pub use params::{Accuracy, Ensemble};

@@ -1,0 +1,108 @@
+//! Parameters: ensembles and accuracy knobs.
+
+use crate::error::{AsmError, Result};
+
+/// Thermodynamic ensemble of a run.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Ensemble {
+    /// Constant volume: the box is fixed, the solvent flow is $V^f = y\hat x$.
+    Volume,
+    /// Constant pressure $p^*$: the box dilates at the rate $\kappa$ that keeps $p = p^*$,
+    /// bounded below by $-$`max_compression_rate` while the state is too dilute to carry $p^*$.
+    Pressure {
+        /// Target pressure $p^*$ [$\eta_0 \dot\gamma$].
+        target: f64,
+        /// Largest compression rate $-\kappa$ per unit strain.
+        max_compression_rate: f64,
+    },
+    /// Compression at the fixed rate $\kappa = -$`rate` (used to prepare a packing fraction).
+    Compress {
+        /// Compression rate $-\kappa$ per unit strain.
+        rate: f64,
+    },
+}
+
+impl Ensemble {
+    /// Checks the ensemble's parameters.
+    pub fn validate(&self) -> Result<()> {
+        match *self {
+            Ensemble::Volume => Ok(()),
+            Ensemble::Pressure {
+                target,
+                max_compression_rate,
+            } => {
+                if !(target.is_finite() && target > 0.0) {
+                    return Err(AsmError::invalid("pressure", target, "a finite number > 0"));
+                }
+                positive("max_compression_rate", max_compression_rate)
+            }
+            Ensemble::Compress { rate } => positive("max_compression_rate", rate),
+        }
+    }
+}
+
+/// Accuracy knobs of the event-driven integration, in units of strain and of the mean
+/// diameter. What each costs in time is measured by the accuracy benchmark.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Accuracy {
+    /// Largest strain step between events.
+    pub max_step: f64,
+    /// Largest non-affine displacement of any particle in one step [diameters].
+    pub max_displacement: f64,
+    /// A collision is located when the gap of the approaching pair is within this [diameters].
+    pub event_tol: f64,
+    /// A contact opening is located when its force is within this times the mean force.
+    pub force_tol: f64,
+    /// Contacts are projected back to touching until every |gap| is below this [diameters].
+    pub projection_tol: f64,
+    /// Neighbour-list skin [diameters].
+    pub skin: f64,
+}
+
+impl Default for Accuracy {
+    fn default() -> Self {
+        Accuracy {
+            max_step: 0.05,
+            max_displacement: 0.02,
+            event_tol: 1e-10,
+            force_tol: 1e-9,
+            projection_tol: 1e-13,
+            skin: 0.3,
+        }
+    }
+}
+
+fn positive(field: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(AsmError::invalid(field, v, "a finite number > 0"))
+    }
+}
+
+impl Accuracy {
+    /// Checks every knob.
+    pub fn validate(&self) -> Result<()> {
+        positive("max_step", self.max_step)?;
+        positive("max_displacement", self.max_displacement)?;
+        positive("event_tol", self.event_tol)?;
+        positive("force_tol", self.force_tol)?;
+        positive("projection_tol", self.projection_tol)?;
+        positive("skin", self.skin)?;
+        if self.event_tol > 1e-3 {
+            return Err(AsmError::invalid(
+                "event_tol",
+                self.event_tol,
+                "a number in (0, 1e-3]",
+            ));
+        }
+        if self.projection_tol > self.event_tol {
+            return Err(AsmError::invalid(
+                "projection_tol",
+                self.projection_tol,
+                "a number in (0, event_tol]",
+            ));
+        }
+        Ok(())
+    }
+}

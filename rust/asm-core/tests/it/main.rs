@@ -1,0 +1,2 @@
+//! Integration tests of asm-core (one binary).
+mod analytic;
