@@ -400,6 +400,12 @@ where
         }
         t
     }
+    /// Restarts the strain count and the event log (after a preparation).
+    pub fn reset_log(&mut self) {
+        self.strain = 0.0;
+        self.events.clear();
+    }
+
     /// Switches the ensemble (e.g. from compression to constant volume) and re-solves.
     pub fn set_ensemble(&mut self, ensemble: Ensemble) -> Result<()> {
         ensemble.validate()?;
@@ -515,25 +521,17 @@ where
         j
     }
 
-    /// Forces and κ on a fixed contact set with factor `j`: $f = -N^{-1}(\gamma + \kappa r)$,
-    /// κ from the ensemble (DESIGN §1 for constant pressure, capped while dilute).
-    fn forces_on(&mut self, j: usize, geo: &Geometry, volume: f64) -> (Vec<f64>, f64) {
+    /// Forces and κ on a fixed contact set with factor `j`: $f = -N^{-1}(\gamma + \kappa r)$.
+    /// κ is `fixed` if given, else the ensemble's: for constant pressure the κ of DESIGN §1
+    /// that makes $p = p^*$ on this set, capped at −`max_compression_rate`.
+    fn forces_on(&mut self, j: usize, geo: &Geometry, volume: f64, fixed: Option<f64>) -> (Vec<f64>, f64) {
         let m = geo.r.len();
         let nm = &mut self.cache[j].0;
-        match self.ensemble {
-            Ensemble::Volume | Ensemble::Compress { .. } => {
-                let kappa = match self.ensemble {
-                    Ensemble::Compress { rate } => -rate,
-                    _ => 0.0,
-                };
-                let mut f: Vec<f64> = (0..m).map(|c| -(geo.gamma[c] + kappa * geo.r[c])).collect();
-                nm.solve_in_place(&mut f);
-                (f, kappa)
-            }
-            Ensemble::Pressure {
-                target,
-                max_compression_rate,
-            } => {
+        let kappa = match (fixed, self.ensemble) {
+            (Some(k), _) => k,
+            (None, Ensemble::Volume) => 0.0,
+            (None, Ensemble::Compress { rate }) => -rate,
+            (None, Ensemble::Pressure { target, max_compression_rate }) => {
                 if m == 0 {
                     return (Vec::new(), -max_compression_rate);
                 }
@@ -548,33 +546,34 @@ where
                     kappa = -max_compression_rate;
                 }
                 let f = u.iter().zip(&w).map(|(u, w)| -(u + kappa * w)).collect();
-                (f, kappa)
+                return (f, kappa);
             }
-        }
+        };
+        let mut f: Vec<f64> = (0..m).map(|c| -(geo.gamma[c] + kappa * geo.r[c])).collect();
+        nm.solve_in_place(&mut f);
+        (f, kappa)
     }
 
-    /// Solves the LCP over the candidate pairs `cand` (sorted) by the Lawson–Hanson active-set
-    /// method, warm-started from the feasible forces `f0` (≥ 0) on the candidates marked in
-    /// `active0`, and makes the result the current state. Returns the candidates that did not
-    /// end active.
-    fn solve_lcp(
+    /// Lawson–Hanson active-set solution of the LCP at fixed κ over the candidates `cand`,
+    /// warm-started from the feasible forces `f` (≥ 0) on the candidates marked `active`.
+    /// On return `f` and `active` hold the solution.
+    fn lawson_hanson(
         &mut self,
-        cand: Vec<(u32, u32)>,
-        f0: Vec<f64>,
-        active0: Vec<bool>,
-    ) -> Result<Vec<usize>> {
-        let geo = self.geometry(&self.pos, self.bx, &cand);
+        cand: &[(u32, u32)],
+        geo: &Geometry,
+        f: &mut [f64],
+        active: &mut [bool],
+        kappa: f64,
+    ) -> Result<()> {
         let volume = self.volume();
         let epoch = self.epoch;
         let m = cand.len();
-        let mut f = f0;
-        let mut active = active0;
         let max_iter = 10 * m + 100;
         let mut iter = 0;
-        let vscale = 1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        let wtol = self.velocity_tol();
         loop {
             // inner loop: the unconstrained solve on the active set, ratio test toward it
-            let (z_full, kappa) = loop {
+            let z_full = loop {
                 iter += 1;
                 if iter > max_iter {
                     return Err(AsmError::Numerical {
@@ -584,23 +583,23 @@ where
                 }
                 let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
                 let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
-                let sub = subset(&geo, &idx, D);
+                let sub = subset(geo, &idx, D);
                 let j = self.factor(&pairs, &sub, epoch);
-                let (z, kappa) = self.forces_on(j, &sub, volume);
+                let (z, _) = self.forces_on(j, &sub, volume, Some(kappa));
                 let mut z_full = vec![0.0; m];
                 for (a, &c) in idx.iter().enumerate() {
                     z_full[c] = z[a];
                 }
                 if idx.iter().all(|&c| z_full[c] > 0.0) {
-                    break (z_full, kappa);
+                    break z_full;
                 }
-                let mut alpha = 1.0;
+                let mut alpha = f64::INFINITY;
                 let mut arg = usize::MAX;
                 for &c in &idx {
                     if z_full[c] <= 0.0 {
                         let a = f[c] / (f[c] - z_full[c]);
-                        if a < alpha || arg == usize::MAX {
-                            alpha = a.min(alpha);
+                        if a < alpha {
+                            alpha = a;
                             arg = c;
                         }
                     }
@@ -613,14 +612,11 @@ where
                     }
                 }
             };
-            f = z_full;
-            // outer loop: add the inactive candidate that approaches most
-            let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
-            let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
-            let sub = subset(&geo, &idx, D);
-            let fa: Vec<f64> = idx.iter().map(|&c| f[c]).collect();
-            let vna = self.vna_of(&pairs, &sub.normals, &fa);
-            let mut worst = (-1e-11 * vscale, usize::MAX);
+            f.copy_from_slice(&z_full);
+            self.stats.lcp_iterations += 1;
+            // outer loop: add the inactive candidate that approaches fastest
+            let vna = self.vna_of(cand, &geo.normals, f);
+            let mut worst = (-wtol, usize::MAX);
             for c in (0..m).filter(|&c| !active[c]) {
                 let (i, k) = cand[c];
                 let d = Self::separation(&self.pos, self.bx, i, k);
@@ -629,17 +625,105 @@ where
                     worst = (w, c);
                 }
             }
-            self.stats.lcp_iterations += 1;
             if worst.1 == usize::MAX {
-                self.contacts = pairs;
-                self.geo = sub;
-                self.forces = fa;
-                self.kappa = kappa;
-                self.vna = vna;
-                return Ok((0..m).filter(|&c| !active[c]).collect());
+                return Ok(());
             }
             active[worst.1] = true;
         }
+    }
+
+    /// Solves the LCP over the candidate pairs `cand` (sorted), warm-started from the feasible
+    /// forces `f0` (≥ 0) on the candidates marked in `active0`, and makes the result the
+    /// current state. Returns the candidates that did not end active.
+    ///
+    /// At constant pressure this is the QP $\min \tfrac12 f^\top N f + f^\top\gamma$ over
+    /// $f \ge 0$, $\langle r|f\rangle = p^* D\Omega$, with κ its multiplier: the pressure
+    /// $p(\kappa)$ of the fixed-κ LCP is continuous and non-increasing, and its root is found
+    /// by Newton steps on the current active set, safeguarded by bisection.
+    fn solve_lcp(&mut self, cand: Vec<(u32, u32)>, f0: Vec<f64>, active0: Vec<bool>) -> Result<Vec<usize>> {
+        let geo = self.geometry(&self.pos, self.bx, &cand);
+        let m = cand.len();
+        let mut f = f0;
+        let mut active = active0;
+        match self.ensemble {
+            Ensemble::Volume => self.lawson_hanson(&cand, &geo, &mut f, &mut active, 0.0)?,
+            Ensemble::Compress { rate } => self.lawson_hanson(&cand, &geo, &mut f, &mut active, -rate)?,
+            Ensemble::Pressure { target, max_compression_rate } => {
+                let ptarget = target * D as f64 * self.volume();
+                let pr = |f: &[f64]| geo.r.iter().zip(f).map(|(r, f)| r * f).sum::<f64>();
+                let mut kappa = -max_compression_rate;
+                self.lawson_hanson(&cand, &geo, &mut f, &mut active, kappa)?;
+                let (mut lo, mut hi) = (kappa, f64::INFINITY);
+                let mut converged = pr(&f) <= ptarget;
+                for _ in 0..200 {
+                    if converged {
+                        break;
+                    }
+                    // Newton: the κ that gives p* on the current active set
+                    let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
+                    let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
+                    let sub = subset(&geo, &idx, D);
+                    let j = self.factor(&pairs, &sub, self.epoch);
+                    let (_, k_newton) = self.forces_on(j, &sub, self.volume(), None);
+                    kappa = if k_newton > lo && k_newton < hi {
+                        k_newton
+                    } else if hi.is_finite() {
+                        0.5 * (lo + hi)
+                    } else {
+                        lo + 2.0 * (lo.abs() + 1.0)
+                    };
+                    self.lawson_hanson(&cand, &geo, &mut f, &mut active, kappa)?;
+                    let h = pr(&f) - ptarget;
+                    if h.abs() <= 1e-13 * ptarget {
+                        converged = true;
+                    } else if h > 0.0 {
+                        lo = kappa;
+                    } else {
+                        hi = kappa;
+                    }
+                    // the final active set: its exact κ keeps every force positive
+                    let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
+                    let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
+                    let sub = subset(&geo, &idx, D);
+                    let j = self.factor(&pairs, &sub, self.epoch);
+                    let (fz, kz) = self.forces_on(j, &sub, self.volume(), None);
+                    if kz > -max_compression_rate && fz.iter().all(|&x| x > 0.0) {
+                        let vna = self.vna_of(&pairs, &sub.normals, &fz);
+                        let wtol = self.velocity_tol();
+                        let dual_ok = (0..m).filter(|&c| !active[c]).all(|c| {
+                            let (i, k) = cand[c];
+                            let d = Self::separation(&self.pos, self.bx, i, k);
+                            self.radial_velocity(&d, &vna, kz, i, k) >= -wtol
+                        });
+                        if dual_ok {
+                            for (a, &c) in idx.iter().enumerate() {
+                                f[c] = fz[a];
+                            }
+                            kappa = kz;
+                            converged = true;
+                        }
+                    }
+                }
+                if !converged {
+                    return Err(AsmError::Numerical {
+                        strain: self.strain,
+                        what: "constant-pressure solve: no κ found that gives the target pressure".into(),
+                    });
+                }
+                self.kappa = kappa;
+            }
+        }
+        let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
+        self.contacts = idx.iter().map(|&c| cand[c]).collect();
+        self.geo = subset(&geo, &idx, D);
+        self.forces = idx.iter().map(|&c| f[c]).collect();
+        self.kappa = match self.ensemble {
+            Ensemble::Volume => 0.0,
+            Ensemble::Compress { rate } => -rate,
+            Ensemble::Pressure { .. } => self.kappa,
+        };
+        self.vna = self.vna_of(&self.contacts, &self.geo.normals, &self.forces);
+        Ok((0..m).filter(|&c| !active[c]).collect())
     }
 
     /// Projects the current contacts onto touching distance and re-solves on the same network.
@@ -653,7 +737,7 @@ where
         self.epoch += 1;
         let geo = self.geometry(&self.pos, self.bx, &pairs);
         let j = self.factor(&pairs, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, self.volume());
+        let (f, kappa) = self.forces_on(j, &geo, self.volume(), None);
         self.vna = self.vna_of(&pairs, &geo.normals, &f);
         self.geo = geo;
         self.forces = f;
@@ -730,7 +814,7 @@ where
         let geo_s = self.geometry(&pos_s, bx_s, &pairs);
         let j = self.factor(&pairs, &geo_s, self.epoch);
         let vol_s = bx_s.length.powi(D as i32);
-        let (f_s, k_s) = self.forces_on(j, &geo_s, vol_s);
+        let (f_s, k_s) = self.forces_on(j, &geo_s, vol_s, None);
         let vna_s = self.vna_of(&pairs, &geo_s.normals, &f_s);
         let mut pos1 = Vec::with_capacity(self.pos.len());
         let mut du = Vec::with_capacity(self.pos.len());
@@ -747,7 +831,7 @@ where
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &pairs);
         let j = self.factor(&pairs, &geo1, self.epoch);
-        let (f1, k1) = self.forces_on(j, &geo1, bx1.length.powi(D as i32));
+        let (f1, k1) = self.forces_on(j, &geo1, bx1.length.powi(D as i32), None);
         let vna1 = self.vna_of(&pairs, &geo1.normals, &f1);
         Ok(Trial {
             pos: pos1,

@@ -7,9 +7,11 @@ pub mod broadphase;
 pub mod engine;
 pub mod error;
 pub mod params;
+pub mod prepare;
 pub mod solver;
 
 pub use broadphase::{BroadPhase, Dim, LeBox};
 pub use engine::{Event, EventKind, Simulation, Stats};
 pub use error::{AsmError, Result};
 pub use params::{Accuracy, Ensemble};
+pub use prepare::{prepare, PrepareParams, Sizes, Target};

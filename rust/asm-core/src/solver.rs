@@ -14,7 +14,7 @@ use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
 use faer::{Conj, MatMut, Par, Side, Spec};
 
 /// Pivots of $N$ (whose diagonal is 2) below this are treated as redundant constraints.
-pub const PIVOT_EPSILON: f64 = 1e-10;
+pub const PIVOT_EPSILON: f64 = 1e-14;
 /// Value given to a redundant pivot: large, so that the redundant contact decouples and
 /// carries (almost) no force, which is how a singular $N$ is solved (see `NMatrix::factor`).
 pub const PIVOT_DELTA: f64 = 1e10;

@@ -1,0 +1,250 @@
+//! Preparation of a sheared steady state from a seeded random dilute start.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::broadphase::{BroadPhase, Dim};
+use crate::engine::Simulation;
+use crate::error::{AsmError, Result};
+use crate::params::{Accuracy, Ensemble};
+
+/// Particle size distribution, with number-mean diameter 1.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Sizes {
+    /// All diameters 1.
+    Monodisperse,
+    /// 50:50 mixture with diameter ratio `ratio` (large / small).
+    Bidisperse {
+        /// Large over small diameter (> 1).
+        ratio: f64,
+    },
+    /// Diameters uniform between d_min and `ratio`·d_min.
+    Polydisperse {
+        /// Largest over smallest diameter (> 1).
+        ratio: f64,
+    },
+}
+
+/// What the preparation aims at.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Target {
+    /// Constant pressure p* (the run stays at constant pressure).
+    Pressure(f64),
+    /// Packing fraction φ (compress until reached, then constant volume).
+    PackingFraction(f64),
+}
+
+/// Parameters of [`prepare`].
+#[derive(Clone, Copy, Debug)]
+pub struct PrepareParams {
+    /// Number of particles.
+    pub n: usize,
+    /// Size distribution.
+    pub sizes: Sizes,
+    /// Pressure or packing fraction.
+    pub target: Target,
+    /// Seed of the random start.
+    pub seed: u64,
+    /// Largest compression rate −κ per unit strain while the state is dilute.
+    pub max_compression_rate: f64,
+    /// Strain sheared at the target before the state is returned.
+    pub equilibration_strain: f64,
+    /// Accuracy knobs.
+    pub accuracy: Accuracy,
+}
+
+impl Default for PrepareParams {
+    fn default() -> Self {
+        PrepareParams {
+            n: 256,
+            sizes: Sizes::Bidisperse { ratio: 1.4 },
+            target: Target::Pressure(100.0),
+            seed: 0,
+            max_compression_rate: 0.1,
+            equilibration_strain: 1.0,
+            accuracy: Accuracy::default(),
+        }
+    }
+}
+
+/// Diameters of `n` particles drawn from `sizes` (number mean 1), largest first.
+pub fn diameters(n: usize, sizes: Sizes, rng: &mut impl Rng) -> Result<Vec<f64>> {
+    let mut d = match sizes {
+        Sizes::Monodisperse => vec![1.0; n],
+        Sizes::Bidisperse { ratio } => {
+            check_ratio(ratio)?;
+            let small = 2.0 / (1.0 + ratio);
+            (0..n).map(|i| if i < n / 2 { small * ratio } else { small }).collect()
+        }
+        Sizes::Polydisperse { ratio } => {
+            check_ratio(ratio)?;
+            let small = 2.0 / (1.0 + ratio);
+            (0..n).map(|_| small * (1.0 + (ratio - 1.0) * rng.random::<f64>())).collect()
+        }
+    };
+    // exact number mean 1
+    let mean = d.iter().sum::<f64>() / n as f64;
+    d.iter_mut().for_each(|x| *x /= mean);
+    d.sort_by(|a, b| b.total_cmp(a));
+    Ok(d)
+}
+
+fn check_ratio(ratio: f64) -> Result<()> {
+    if ratio.is_finite() && (1.0..=100.0).contains(&ratio) {
+        Ok(())
+    } else {
+        Err(AsmError::invalid("size_ratio", ratio, "a number in [1, 100]"))
+    }
+}
+
+fn ball_volume(d: usize, a: f64) -> f64 {
+    if d == 2 {
+        std::f64::consts::PI * a * a
+    } else {
+        4.0 / 3.0 * std::f64::consts::PI * a * a * a
+    }
+}
+
+/// Random sequential placement of disks/spheres of the given radii at packing fraction `phi`,
+/// with gaps of at least 1 % of a diameter. `None` if it fails.
+fn random_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> Option<(Vec<[f64; D]>, f64)> {
+    let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
+    let l = (vol / phi).powf(1.0 / D as f64);
+    let amax = radii.iter().cloned().fold(0.0, f64::max);
+    let cell = 2.0 * amax * 1.01;
+    let nc = ((l / cell).floor() as usize).max(1);
+    let cw = l / nc as f64;
+    let mut grid: Vec<Vec<usize>> = vec![Vec::new(); nc.pow(D as u32)];
+    let mut pos: Vec<[f64; D]> = Vec::with_capacity(radii.len());
+    let cell_of = |p: &[f64; D]| -> [usize; D] {
+        let mut c = [0usize; D];
+        for x in 0..D {
+            c[x] = ((p[x] / cw) as usize).min(nc - 1);
+        }
+        c
+    };
+    let flat = |c: &[usize; D]| c.iter().fold(0, |acc, &v| acc * nc + v);
+    for (i, &a) in radii.iter().enumerate() {
+        let mut placed = false;
+        for _ in 0..20_000 {
+            let mut p = [0.0; D];
+            for x in p.iter_mut() {
+                *x = rng.random::<f64>() * l;
+            }
+            let c = cell_of(&p);
+            let mut ok = true;
+            let span = if nc >= 3 { 1 } else { nc as isize };
+            'scan: for off in 0..(3usize.pow(D as u32)) {
+                let mut cc = [0usize; D];
+                let mut o = off;
+                for x in 0..D {
+                    let dv = (o % 3) as isize - 1;
+                    o /= 3;
+                    if span < 1 && dv != 0 {
+                        continue 'scan;
+                    }
+                    cc[x] = (c[x] as isize + dv).rem_euclid(nc as isize) as usize;
+                }
+                for &j in &grid[flat(&cc)] {
+                    let mut r2 = 0.0;
+                    for x in 0..D {
+                        let mut dx = pos[j][x] - p[x];
+                        dx -= l * (dx / l).round();
+                        r2 += dx * dx;
+                    }
+                    let s = (a + radii[j]) * 1.01;
+                    if r2 < s * s {
+                        ok = false;
+                        break 'scan;
+                    }
+                }
+            }
+            if ok {
+                grid[flat(&c)].push(i);
+                pos.push(p);
+                placed = true;
+                break;
+            }
+        }
+        if !placed {
+            return None;
+        }
+    }
+    Some((pos, l))
+}
+
+/// A steady state of N particles prepared from a seeded random dilute start: compression
+/// under shear at a bounded rate up to the target pressure (then constant pressure) or the
+/// target packing fraction (then constant volume), then `equilibration_strain` of shear.
+/// The returned state has strain 0 and an empty event log. Same seed and build: same state.
+pub fn prepare<const D: usize>(p: &PrepareParams) -> Result<Simulation<D>>
+where
+    Dim<D>: BroadPhase,
+{
+    if p.n < 2 {
+        return Err(AsmError::invalid("n", p.n, "an integer >= 2"));
+    }
+    if !(p.equilibration_strain.is_finite() && p.equilibration_strain >= 0.0) {
+        return Err(AsmError::invalid("equilibration_strain", p.equilibration_strain, "a finite number >= 0"));
+    }
+    if !(p.max_compression_rate.is_finite() && p.max_compression_rate > 0.0) {
+        return Err(AsmError::invalid("max_compression_rate", p.max_compression_rate, "a finite number > 0"));
+    }
+    match p.target {
+        Target::Pressure(x) if !(x.is_finite() && x > 0.0) => {
+            return Err(AsmError::invalid("pressure", x, "a finite number > 0"))
+        }
+        Target::PackingFraction(x) if !(x.is_finite() && x > 0.0 && x < 1.0) => {
+            return Err(AsmError::invalid("phi", x, "a number in (0, 1)"))
+        }
+        _ => {}
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
+    let radii: Vec<f64> = diameters(p.n, p.sizes, &mut rng)?.iter().map(|d| d / 2.0).collect();
+    let mut phi0 = if D == 2 { 0.3 } else { 0.2 };
+    if let Target::PackingFraction(x) = p.target {
+        phi0 = f64::min(phi0, x);
+    }
+    // a box big enough for the neighbour search
+    let amax = radii.iter().cloned().fold(0.0, f64::max);
+    let lmin = 2.0 * (2.0 * amax + p.accuracy.skin) * 1.05;
+    let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
+    phi0 = phi0.min(vol / lmin.powi(D as i32));
+    let (pos, l) = loop {
+        if let Some(s) = random_start::<D>(&radii, phi0, &mut rng) {
+            break s;
+        }
+        phi0 *= 0.8;
+    };
+    let mut sim = match p.target {
+        Target::Pressure(target) => {
+            let ens = Ensemble::Pressure { target, max_compression_rate: p.max_compression_rate };
+            let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
+            // compress at the capped rate until the pressure constraint takes over
+            let budget = 20.0 + 10.0 * (1.0 / phi0).ln() / p.max_compression_rate;
+            while sim.dilation_rate() <= -p.max_compression_rate {
+                if sim.strain() > budget {
+                    return Err(AsmError::Numerical {
+                        strain: sim.strain(),
+                        what: format!("preparation did not reach pressure {target} within strain {budget:.1}"),
+                    });
+                }
+                sim.run(0.01)?;
+            }
+            sim
+        }
+        Target::PackingFraction(phi) => {
+            let ens = Ensemble::Compress { rate: p.max_compression_rate };
+            let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
+            if phi > sim.packing_fraction() {
+                let budget = 20.0 + 10.0 * (phi / phi0).ln() / p.max_compression_rate;
+                sim.compress_to(phi, budget)?;
+            }
+            sim.set_ensemble(Ensemble::Volume)?;
+            sim
+        }
+    };
+    sim.run(p.equilibration_strain)?;
+    sim.reset_log();
+    Ok(sim)
+}
