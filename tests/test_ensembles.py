@@ -116,3 +116,28 @@ def test_dilute_pressure_ensemble_compresses_at_capped_rate():
     assert sim.box_length == pytest.approx(L0 * np.exp(-rate * 0.5), rel=1e-6)
     # Positions dilate about the origin with the box: fractional y is fixed.
     np.testing.assert_allclose(sim.positions[:, 1] / sim.box_length, R[:, 1] / L0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("p_target", [0.5e-3, 2e-3])
+def test_pressure_ensemble_single_contact_analytic(p_target):
+    # One contact (r = 1, θ = 3π/4, γ_c = −1/2) in a box of side 10:
+    # p* = r f/(DΩ) fixes f = p* DΩ / r, and f = −(γ + κ r)/2 fixes κ.
+    L, D = 10.0, 2
+    u = np.array([np.cos(3 * np.pi / 4), np.sin(3 * np.pi / 4)])
+    R = np.array([[5.0, 5.0] - u / 2, [5.0, 5.0] + u / 2])
+    sim = asm_rs.Simulation.from_state(R, np.full(2, 0.5), L, ensemble="pressure", pressure=p_target,
+                                       max_compression_rate=1.0)
+    f_exp = p_target * D * L**D
+    kappa_exp = -(2 * f_exp - 0.5)
+    assert sim.forces == pytest.approx([f_exp], rel=1e-10)
+    assert sim.dilation_rate == pytest.approx(kappa_exp, rel=1e-10)
+    assert sim.pressure == pytest.approx(p_target, rel=1e-10)
+    for _ in range(3):
+        sim.run(0.02)
+        s = dense.snapshot(sim)
+        assert abs(s["pressure"] - p_target) <= 1e-8 * p_target
+        kappa, scale = kappa_from_active_set(s)
+        assert abs(s["kappa"] - kappa) <= 1e-8 * scale
+        np.testing.assert_allclose(
+            s["velocities"], dense.affine_velocity(s["positions"], s["kappa"]) + s["nonaffine"], atol=1e-12
+        )

@@ -17,7 +17,7 @@ RUNS = [
 ]
 
 
-def check_state(s, p_target):
+def check_state(s):
     where = f"strain {s['strain']}"
     for key in ("positions", "radii", "velocities", "nonaffine", "forces"):
         assert np.all(np.isfinite(s[key])), f"{key} not finite at {where}"
@@ -30,6 +30,7 @@ def check_state(s, p_target):
     _, gaps, sig = dense.pair_gaps(*geom, s["contacts"])
     assert len(gaps) > 0, f"no contacts at {where}"
     assert np.max(np.abs(gaps) / sig) <= 1e-8, f"a contact is not touching at {where}"
+    p_target = s["target_pressure"]
     assert abs(s["pressure"] - p_target) <= 1e-8 * p_target, where
     assert np.all((s["positions"] >= 0) & (s["positions"] < s["box_length"]))
 
@@ -60,10 +61,11 @@ def test_run_invariants(dim, p_target, strain, step):
     sim = asm_rs.Simulation.prepare(dim=dim, n=N, pressure=p_target, seed=31, equilibration_strain=0.2)
     n_before = sim.events().num_rows
     strain0 = sim.strain
-    check_state(dense.snapshot(sim), p_target)
+    assert sim.target_pressure == p_target
+    check_state(dense.snapshot(sim))
     for _ in range(int(round(strain / step))):
         sim.run(step)
-        check_state(dense.snapshot(sim), p_target)
+        check_state(dense.snapshot(sim))
     assert sim.strain == pytest.approx(strain0 + strain, abs=1e-9)
     ev = sim.events().to_pylist()[n_before:]
     check_events(ev, N, strain0, sim.strain)

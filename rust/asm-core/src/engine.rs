@@ -119,12 +119,20 @@ pub struct Simulation<const D: usize> {
     ensemble: Ensemble,
     acc: Accuracy,
     mean_diameter: f64,
+    /// Pattern of N: the contacts at the last collision; pairs that opened since are masked.
+    net: Vec<(u32, u32)>,
+    mask: Vec<bool>,
+    /// Geometry and forces over `net` (forces 0 where masked).
+    ngeo: Geometry,
+    fnet: Vec<f64>,
+    /// The active contacts, their geometry and forces (derived from the above).
     contacts: Vec<(u32, u32)>,
     geo: Geometry,
     forces: Vec<f64>,
     kappa: f64,
     vna: Vec<Vect<D>>,
-    cache: Vec<(NMatrix, u64)>,
+    /// Factors of N: (factor, epoch of the positions it was computed at, mask).
+    cache: Vec<(NMatrix, u64, Vec<bool>)>,
     evicted: Stats,
     epoch: u64,
     nlist: NeighbourList<D>,
@@ -221,6 +229,10 @@ where
             ensemble,
             acc: accuracy,
             mean_diameter,
+            net: Vec::new(),
+            mask: Vec::new(),
+            ngeo: Geometry::default(),
+            fnet: Vec::new(),
             contacts: Vec::new(),
             geo: Geometry::default(),
             forces: Vec::new(),
@@ -375,7 +387,7 @@ where
         s.symbolic = self.evicted.symbolic;
         s.numeric = self.evicted.numeric;
         s.solves = self.evicted.solves;
-        for (m, _) in &self.cache {
+        for (m, _, _) in &self.cache {
             s.symbolic += m.n_symbolic;
             s.numeric += m.n_numeric;
             s.solves += m.n_solves;
@@ -410,9 +422,9 @@ where
     pub fn set_ensemble(&mut self, ensemble: Ensemble) -> Result<()> {
         ensemble.validate()?;
         self.ensemble = ensemble;
-        let cand = self.contacts.clone();
-        let f0 = self.forces.iter().map(|f| f.max(0.0)).collect();
-        self.solve_lcp(cand, f0, vec![true; self.contacts.len()])?;
+        let cand = self.net.clone();
+        let f0 = self.fnet.iter().map(|f| f.max(0.0)).collect();
+        self.solve_lcp(cand, f0, self.mask.clone())?;
         self.settle()
     }
 
@@ -494,86 +506,89 @@ where
 
     // ------------------------------------------------------------------ linear algebra
 
-    /// Index of the cached factor of N for `pairs`, creating it (symbolic analysis) if needed.
+    /// Index of the cached symbolic factor of N for the pattern `pairs`, creating it if needed.
     fn nmat(&mut self, pairs: &[(u32, u32)]) -> usize {
-        if let Some(j) = self.cache.iter().position(|(m, _)| m.pairs() == pairs) {
+        if let Some(j) = self.cache.iter().position(|(m, _, _)| m.pairs() == pairs) {
             return j;
         }
         if self.cache.len() == CACHE {
-            let (m, _) = self.cache.remove(0);
+            let (m, _, _) = self.cache.remove(0);
             self.evicted.symbolic += m.n_symbolic;
             self.evicted.numeric += m.n_numeric;
             self.evicted.solves += m.n_solves;
         }
-        self.cache
-            .push((NMatrix::new(pairs, self.pos.len()), u64::MAX));
+        self.cache.push((NMatrix::new(pairs, self.pos.len()), u64::MAX, Vec::new()));
         self.cache.len() - 1
     }
 
-    /// Factor of N for `pairs` at the geometry `geo` (numeric factorisation unless it is
-    /// already done for this epoch of positions).
-    fn factor(&mut self, pairs: &[(u32, u32)], geo: &Geometry, epoch: u64) -> usize {
+    /// Factor of N for the pattern `pairs` with contacts `mask` active, at the geometry `geo`
+    /// (numeric factorisation unless already done for this epoch of positions and this mask).
+    fn factor(&mut self, pairs: &[(u32, u32)], mask: &[bool], geo: &Geometry, epoch: u64) -> usize {
         let j = self.nmat(pairs);
-        if self.cache[j].1 != epoch {
-            self.cache[j].0.factor(&geo.normals, D);
-            self.cache[j].1 = epoch;
+        let e = &mut self.cache[j];
+        if e.1 != epoch || e.2 != mask {
+            e.0.factor(&geo.normals, D, mask);
+            e.1 = epoch;
+            e.2.clear();
+            e.2.extend_from_slice(mask);
         }
         j
     }
 
-    /// Forces and κ on a fixed contact set with factor `j`: $f = -N^{-1}(\gamma + \kappa r)$.
-    /// κ is `fixed` if given, else the ensemble's: for constant pressure the κ of DESIGN §1
-    /// that makes $p = p^*$ on this set, capped at −`max_compression_rate`.
-    fn forces_on(&mut self, j: usize, geo: &Geometry, volume: f64, fixed: Option<f64>) -> (Vec<f64>, f64) {
+    /// Forces and κ on the active contacts of a pattern, with factor `j`:
+    /// $f = -N^{-1}(\gamma + \kappa r)$, zero where masked. κ is the ensemble's: for constant pressure the κ of DESIGN §1 that makes $p = p^*$ on this set,
+    /// capped at −`max_compression_rate`.
+    fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64) -> (Vec<f64>, f64) {
         let m = geo.r.len();
         let nm = &mut self.cache[j].0;
-        let kappa = match (fixed, self.ensemble) {
-            (Some(k), _) => k,
-            (None, Ensemble::Volume) => 0.0,
-            (None, Ensemble::Compress { rate }) => -rate,
-            (None, Ensemble::Pressure { target, max_compression_rate }) => {
-                if m == 0 {
-                    return (Vec::new(), -max_compression_rate);
+        let masked = |v: &[f64]| -> Vec<f64> { v.iter().zip(mask).map(|(x, &a)| if a { *x } else { 0.0 }).collect() };
+        let kappa = match self.ensemble {
+            Ensemble::Volume => 0.0,
+            Ensemble::Compress { rate } => -rate,
+            Ensemble::Pressure { target, max_compression_rate } => {
+                if !mask.iter().any(|&a| a) {
+                    return (vec![0.0; m], -max_compression_rate);
                 }
-                let mut u = geo.gamma.clone();
+                let mut u = masked(&geo.gamma);
                 nm.solve_in_place(&mut u);
-                let mut w = geo.r.clone();
+                let mut w = masked(&geo.r);
                 nm.solve_in_place(&mut w);
-                let ru: f64 = geo.r.iter().zip(&u).map(|(a, b)| a * b).sum();
-                let rw: f64 = geo.r.iter().zip(&w).map(|(a, b)| a * b).sum();
+                let ru: f64 = (0..m).filter(|&c| mask[c]).map(|c| geo.r[c] * u[c]).sum();
+                let rw: f64 = (0..m).filter(|&c| mask[c]).map(|c| geo.r[c] * w[c]).sum();
                 let mut kappa = -(target * D as f64 * volume + ru) / rw;
                 if !kappa.is_finite() || kappa < -max_compression_rate {
                     kappa = -max_compression_rate;
                 }
-                let f = u.iter().zip(&w).map(|(u, w)| -(u + kappa * w)).collect();
+                let f = (0..m).map(|c| if mask[c] { -(u[c] + kappa * w[c]) } else { 0.0 }).collect();
                 return (f, kappa);
             }
         };
-        let mut f: Vec<f64> = (0..m).map(|c| -(geo.gamma[c] + kappa * geo.r[c])).collect();
+        let mut f: Vec<f64> = (0..m).map(|c| if mask[c] { -(geo.gamma[c] + kappa * geo.r[c]) } else { 0.0 }).collect();
         nm.solve_in_place(&mut f);
+        for c in 0..m {
+            if !mask[c] {
+                f[c] = 0.0;
+            }
+        }
         (f, kappa)
     }
 
-    /// Lawson–Hanson active-set solution of the LCP at fixed κ over the candidates `cand`,
-    /// warm-started from the feasible forces `f` (≥ 0) on the candidates marked `active`.
-    /// On return `f` and `active` hold the solution.
-    fn lawson_hanson(
-        &mut self,
-        cand: &[(u32, u32)],
-        geo: &Geometry,
-        f: &mut [f64],
-        active: &mut [bool],
-        kappa: f64,
-    ) -> Result<()> {
+    /// Lawson–Hanson active-set solution of the LCP over the candidates `cand`, warm-started
+    /// from the feasible forces `f` (≥ 0) on the candidates marked `active`. At constant
+    /// pressure κ is part of each solve on the active set (the QP with ⟨r|f⟩ = p*DΩ).
+    /// Every iteration reuses the symbolic factor of `cand`. On return `f` and `active` hold
+    /// the solution; returns κ.
+    fn lawson_hanson(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool]) -> Result<f64> {
         let volume = self.volume();
         let epoch = self.epoch;
         let m = cand.len();
         let max_iter = 10 * m + 100;
         let mut iter = 0;
         let wtol = self.velocity_tol();
+        let mut added = usize::MAX;
         loop {
             // inner loop: the unconstrained solve on the active set, ratio test toward it
-            let z_full = loop {
+            let (z, kappa) = loop {
                 iter += 1;
                 if iter > max_iter {
                     return Err(AsmError::Numerical {
@@ -581,38 +596,45 @@ where
                         what: format!("active-set LCP did not converge in {max_iter} iterations"),
                     });
                 }
-                let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
-                let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
-                let sub = subset(geo, &idx, D);
-                let j = self.factor(&pairs, &sub, epoch);
-                let (z, _) = self.forces_on(j, &sub, volume, Some(kappa));
-                let mut z_full = vec![0.0; m];
-                for (a, &c) in idx.iter().enumerate() {
-                    z_full[c] = z[a];
+                let j = self.factor(cand, active, geo, epoch);
+                let (z, kappa) = self.forces_on(j, geo, active, volume);
+                if (0..m).all(|c| !active[c] || z[c] > 0.0) {
+                    break (z, kappa);
                 }
-                if idx.iter().all(|&c| z_full[c] > 0.0) {
-                    break z_full;
+                if added != usize::MAX && z[added] <= 0.0 {
+                    // an approaching pair whose contact cannot carry force: N is singular with
+                    // an inconsistent right-hand side (a rigid loop through the periodic box)
+                    return Err(AsmError::Numerical {
+                        strain: self.strain,
+                        what: format!(
+                            "contact {:?} closes a rigid loop (singular N with inconsistent strain rate): \
+                             the network is jammed against the imposed flow",
+                            cand[added]
+                        ),
+                    });
                 }
+                added = usize::MAX;
                 let mut alpha = f64::INFINITY;
                 let mut arg = usize::MAX;
-                for &c in &idx {
-                    if z_full[c] <= 0.0 {
-                        let a = f[c] / (f[c] - z_full[c]);
-                        if a < alpha {
-                            alpha = a;
-                            arg = c;
-                        }
+                for c in (0..m).filter(|&c| active[c] && z[c] <= 0.0) {
+                    let a = f[c] / (f[c] - z[c]);
+                    if a < alpha {
+                        alpha = a;
+                        arg = c;
                     }
                 }
-                for &c in &idx {
-                    f[c] += alpha * (z_full[c] - f[c]);
+                for c in 0..m {
+                    if !active[c] {
+                        continue;
+                    }
+                    f[c] += alpha * (z[c] - f[c]);
                     if c == arg || f[c] <= 0.0 {
                         f[c] = 0.0;
                         active[c] = false;
                     }
                 }
             };
-            f.copy_from_slice(&z_full);
+            f.copy_from_slice(&z);
             self.stats.lcp_iterations += 1;
             // outer loop: add the inactive candidate that approaches fastest
             let vna = self.vna_of(cand, &geo.normals, f);
@@ -626,153 +648,83 @@ where
                 }
             }
             if worst.1 == usize::MAX {
-                return Ok(());
+                return Ok(kappa);
             }
             active[worst.1] = true;
+            added = worst.1;
         }
     }
 
-    /// Solves the LCP over the candidate pairs `cand` (sorted), warm-started from the feasible
-    /// forces `f0` (≥ 0) on the candidates marked in `active0`, and makes the result the
-    /// current state. Returns the candidates that did not end active.
-    ///
-    /// At constant pressure this is the QP $\min \tfrac12 f^\top N f + f^\top\gamma$ over
-    /// $f \ge 0$, $\langle r|f\rangle = p^* D\Omega$, with κ its multiplier: the pressure
-    /// $p(\kappa)$ of the fixed-κ LCP is continuous and non-increasing, and its root is found
-    /// by Newton steps on the current active set, safeguarded by bisection.
+    /// Solves the LCP over the candidate pairs `cand` (sorted; they become the pattern of N),
+    /// warm-started from the feasible forces `f0` (≥ 0) on the candidates marked in `active0`,
+    /// and makes the result the current state. Returns the candidates that did not end active.
     fn solve_lcp(&mut self, cand: Vec<(u32, u32)>, f0: Vec<f64>, active0: Vec<bool>) -> Result<Vec<usize>> {
         let geo = self.geometry(&self.pos, self.bx, &cand);
         let m = cand.len();
         let mut f = f0;
         let mut active = active0;
-        match self.ensemble {
-            Ensemble::Volume => self.lawson_hanson(&cand, &geo, &mut f, &mut active, 0.0)?,
-            Ensemble::Compress { rate } => self.lawson_hanson(&cand, &geo, &mut f, &mut active, -rate)?,
-            Ensemble::Pressure { target, max_compression_rate } => {
-                let ptarget = target * D as f64 * self.volume();
-                let pr = |f: &[f64]| geo.r.iter().zip(f).map(|(r, f)| r * f).sum::<f64>();
-                let mut kappa = -max_compression_rate;
-                self.lawson_hanson(&cand, &geo, &mut f, &mut active, kappa)?;
-                let (mut lo, mut hi) = (kappa, f64::INFINITY);
-                let mut converged = pr(&f) <= ptarget;
-                for _ in 0..200 {
-                    if converged {
-                        break;
-                    }
-                    // Newton: the κ that gives p* on the current active set
-                    let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
-                    let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
-                    let sub = subset(&geo, &idx, D);
-                    let j = self.factor(&pairs, &sub, self.epoch);
-                    let (_, k_newton) = self.forces_on(j, &sub, self.volume(), None);
-                    kappa = if k_newton > lo && k_newton < hi {
-                        k_newton
-                    } else if hi.is_finite() {
-                        0.5 * (lo + hi)
-                    } else {
-                        lo + 2.0 * (lo.abs() + 1.0)
-                    };
-                    self.lawson_hanson(&cand, &geo, &mut f, &mut active, kappa)?;
-                    let h = pr(&f) - ptarget;
-                    if h.abs() <= 1e-13 * ptarget {
-                        converged = true;
-                    } else if h > 0.0 {
-                        lo = kappa;
-                    } else {
-                        hi = kappa;
-                    }
-                    // the final active set: its exact κ keeps every force positive
-                    let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
-                    let pairs: Vec<(u32, u32)> = idx.iter().map(|&c| cand[c]).collect();
-                    let sub = subset(&geo, &idx, D);
-                    let j = self.factor(&pairs, &sub, self.epoch);
-                    let (fz, kz) = self.forces_on(j, &sub, self.volume(), None);
-                    if kz > -max_compression_rate && fz.iter().all(|&x| x > 0.0) {
-                        let vna = self.vna_of(&pairs, &sub.normals, &fz);
-                        let wtol = self.velocity_tol();
-                        let dual_ok = (0..m).filter(|&c| !active[c]).all(|c| {
-                            let (i, k) = cand[c];
-                            let d = Self::separation(&self.pos, self.bx, i, k);
-                            self.radial_velocity(&d, &vna, kz, i, k) >= -wtol
-                        });
-                        if dual_ok {
-                            for (a, &c) in idx.iter().enumerate() {
-                                f[c] = fz[a];
-                            }
-                            kappa = kz;
-                            converged = true;
-                        }
-                    }
-                }
-                if !converged {
-                    return Err(AsmError::Numerical {
-                        strain: self.strain,
-                        what: "constant-pressure solve: no κ found that gives the target pressure".into(),
-                    });
-                }
-                self.kappa = kappa;
-            }
-        }
-        let idx: Vec<usize> = (0..m).filter(|&c| active[c]).collect();
-        self.contacts = idx.iter().map(|&c| cand[c]).collect();
-        self.geo = subset(&geo, &idx, D);
-        self.forces = idx.iter().map(|&c| f[c]).collect();
-        self.kappa = match self.ensemble {
-            Ensemble::Volume => 0.0,
-            Ensemble::Compress { rate } => -rate,
-            Ensemble::Pressure { .. } => self.kappa,
-        };
-        self.vna = self.vna_of(&self.contacts, &self.geo.normals, &self.forces);
-        Ok((0..m).filter(|&c| !active[c]).collect())
+        let was_active = active.clone();
+        let kappa = self.lawson_hanson(&cand, &geo, &mut f, &mut active)?;
+        self.net = cand;
+        self.mask = active;
+        self.ngeo = geo;
+        self.fnet = f;
+        self.kappa = kappa;
+        self.commit();
+        Ok((0..m).filter(|&c| was_active[c] && !self.mask[c]).collect())
+    }
+
+    /// Derives the active contacts, their geometry, forces and $V_{na} = S^\top f$.
+    fn commit(&mut self) {
+        let idx: Vec<usize> = (0..self.net.len()).filter(|&c| self.mask[c]).collect();
+        self.contacts = idx.iter().map(|&c| self.net[c]).collect();
+        self.geo = subset(&self.ngeo, &idx, D);
+        self.forces = idx.iter().map(|&c| self.fnet[c]).collect();
+        self.vna = self.vna_of(&self.net, &self.ngeo.normals, &self.fnet);
     }
 
     /// Projects the current contacts onto touching distance and re-solves on the same network.
     fn settle(&mut self) -> Result<()> {
         let mut pos = std::mem::take(&mut self.pos);
         let mut du = vec![Vect::<D>::zeros(); pos.len()];
-        let pairs = self.contacts.clone();
+        let (net, mask) = (self.net.clone(), self.mask.clone());
         let bx = self.bx;
-        self.project(&mut pos, bx, &pairs, &mut du)?;
+        self.project(&mut pos, bx, &net, &mask, &mut du)?;
         self.pos = pos;
         self.epoch += 1;
-        let geo = self.geometry(&self.pos, self.bx, &pairs);
-        let j = self.factor(&pairs, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, self.volume(), None);
-        self.vna = self.vna_of(&pairs, &geo.normals, &f);
-        self.geo = geo;
-        self.forces = f;
+        let geo = self.geometry(&self.pos, self.bx, &net);
+        let j = self.factor(&net, &mask, &geo, self.epoch);
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume());
+        self.ngeo = geo;
+        self.fnet = f;
         self.kappa = kappa;
+        self.commit();
         Ok(())
     }
 
-    /// Gauss–Newton projection of `pos` onto $h_c = 0$ for `pairs`: $N\lambda = -h$,
-    /// $R \mathrel{+}= S^\top\lambda$. Adds the moves to `du`.
-    fn project(
-        &mut self,
-        pos: &mut [Vect<D>],
-        bx: LeBox,
-        pairs: &[(u32, u32)],
-        du: &mut [Vect<D>],
-    ) -> Result<()> {
-        if pairs.is_empty() {
+    /// Gauss–Newton projection of `pos` onto $h_c = 0$ for the active contacts of `net`:
+    /// $N\lambda = -h$, $R \mathrel{+}= S^\top\lambda$. Adds the moves to `du`.
+    fn project(&mut self, pos: &mut [Vect<D>], bx: LeBox, net: &[(u32, u32)], mask: &[bool], du: &mut [Vect<D>]) -> Result<()> {
+        if !mask.iter().any(|&a| a) {
             return Ok(());
         }
         let tol = self.acc.projection_tol * self.mean_diameter;
+        let mut hmax = 0.0;
         for it in 0..12 {
-            let geo = self.geometry(pos, bx, pairs);
-            let hmax = geo.gap.iter().fold(0.0f64, |a, h| a.max(h.abs()));
+            let geo = self.geometry(pos, bx, net);
+            hmax = (0..net.len()).filter(|&c| mask[c]).fold(0.0f64, |a, c| a.max(geo.gap[c].abs()));
             if hmax <= tol {
                 return Ok(());
             }
             // the first iteration reuses the last factor (a nearby Jacobian), later ones refactor
-            let j = self.nmat(pairs);
-            if it > 0 || self.cache[j].1 == u64::MAX {
+            let j = self.nmat(net);
+            if it > 0 || self.cache[j].2 != mask {
                 self.epoch += 1;
-                self.factor(pairs, &geo, self.epoch);
+                self.factor(net, mask, &geo, self.epoch);
             }
-            let mut lam: Vec<f64> = geo.gap.iter().map(|h| -h).collect();
+            let mut lam: Vec<f64> = (0..net.len()).map(|c| if mask[c] { -geo.gap[c] } else { 0.0 }).collect();
             self.cache[j].0.solve_in_place(&mut lam);
-            for (c, &(i, k)) in pairs.iter().enumerate() {
+            for (c, &(i, k)) in net.iter().enumerate().filter(|&(c, _)| mask[c]) {
                 let n = Vect::<D>::from_column_slice(&geo.normals[c * D..c * D + D]) * lam[c];
                 pos[k as usize] += n;
                 pos[i as usize] -= n;
@@ -780,8 +732,6 @@ where
                 du[i as usize] -= n;
             }
         }
-        let geo = self.geometry(pos, bx, pairs);
-        let hmax = geo.gap.iter().fold(0.0f64, |a, h| a.max(h.abs()));
         if hmax <= tol.max(1e-12 * self.mean_diameter) {
             return Ok(());
         }
@@ -795,27 +745,18 @@ where
 
     /// One Heun step of size `dt` on the current network, projected onto the manifold.
     fn integrate(&mut self, dt: f64) -> Result<Trial<D>> {
-        let pairs = self.contacts.clone();
+        let (net, mask) = (self.net.clone(), self.mask.clone());
         let k0 = self.kappa;
         let b0 = self.bx;
         let (l0, o0) = (b0.length, b0.offset);
-        let v0: Vec<Vect<D>> = self
-            .pos
-            .iter()
-            .zip(&self.vna)
-            .map(|(p, v)| self.vf(p, k0) + v)
-            .collect();
+        let v0: Vec<Vect<D>> = self.pos.iter().zip(&self.vna).map(|(p, v)| self.vf(p, k0) + v).collect();
         let pos_s: Vec<Vect<D>> = self.pos.iter().zip(&v0).map(|(p, v)| p + v * dt).collect();
-        let bx_s = LeBox {
-            length: l0 + dt * k0 * l0,
-            offset: o0 + dt * (l0 + k0 * o0),
-        };
+        let bx_s = LeBox { length: l0 + dt * k0 * l0, offset: o0 + dt * (l0 + k0 * o0) };
         self.epoch += 1;
-        let geo_s = self.geometry(&pos_s, bx_s, &pairs);
-        let j = self.factor(&pairs, &geo_s, self.epoch);
-        let vol_s = bx_s.length.powi(D as i32);
-        let (f_s, k_s) = self.forces_on(j, &geo_s, vol_s, None);
-        let vna_s = self.vna_of(&pairs, &geo_s.normals, &f_s);
+        let geo_s = self.geometry(&pos_s, bx_s, &net);
+        let j = self.factor(&net, &mask, &geo_s, self.epoch);
+        let (f_s, k_s) = self.forces_on(j, &geo_s, &mask, bx_s.length.powi(D as i32));
+        let vna_s = self.vna_of(&net, &geo_s.normals, &f_s);
         let mut pos1 = Vec::with_capacity(self.pos.len());
         let mut du = Vec::with_capacity(self.pos.len());
         for a in 0..self.pos.len() {
@@ -827,21 +768,13 @@ where
             length: l0 + 0.5 * dt * (k0 * l0 + k_s * bx_s.length),
             offset: o0 + 0.5 * dt * ((l0 + k0 * o0) + (bx_s.length + k_s * bx_s.offset)),
         };
-        self.project(&mut pos1, bx1, &pairs, &mut du)?;
+        self.project(&mut pos1, bx1, &net, &mask, &mut du)?;
         self.epoch += 1;
-        let geo1 = self.geometry(&pos1, bx1, &pairs);
-        let j = self.factor(&pairs, &geo1, self.epoch);
-        let (f1, k1) = self.forces_on(j, &geo1, bx1.length.powi(D as i32), None);
-        let vna1 = self.vna_of(&pairs, &geo1.normals, &f1);
-        Ok(Trial {
-            pos: pos1,
-            bx: bx1,
-            geo: geo1,
-            forces: f1,
-            kappa: k1,
-            vna: vna1,
-            du,
-        })
+        let geo1 = self.geometry(&pos1, bx1, &net);
+        let j = self.factor(&net, &mask, &geo1, self.epoch);
+        let (f1, k1) = self.forces_on(j, &geo1, &mask, bx1.length.powi(D as i32));
+        let vna1 = self.vna_of(&net, &geo1.normals, &f1);
+        Ok(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du })
     }
 
     fn is_contact(&self, p: (u32, u32)) -> bool {
@@ -948,12 +881,6 @@ where
 
     /// One accepted step of at most `max_dt`, then the events at its end.
     fn step(&mut self, max_dt: f64, _target: f64) -> Result<()> {
-        if std::env::var("ASM_DEBUG").is_ok() {
-            eprintln!(
-                "step strain={} max_dt={} contacts={:?} f={:?}",
-                self.strain, max_dt, self.contacts, self.forces
-            );
-        }
         if !self.nlist.valid || self.skin_budget() < 0.3 * self.acc.skin * self.mean_diameter {
             self.rebuild_neighbours();
         }
@@ -989,14 +916,14 @@ where
         dt = dt.max(dt_floor);
         let ftol = self.acc.force_tol * self.force_scale();
         let mut tries = 0;
-        let mut shortened_by = vec![false; self.contacts.len()];
+        let mut shortened_by = vec![false; self.net.len()];
         let trial = loop {
             let trial = self.integrate(dt)?;
             let mut t_est = f64::INFINITY;
             for (c, &f1) in trial.forces.iter().enumerate() {
-                if f1 < -ftol {
+                if self.mask[c] && f1 < -ftol {
                     shortened_by[c] = true;
-                    let f0 = self.forces[c];
+                    let f0 = self.fnet[c];
                     let t = if f0 > f1 {
                         dt * f0 / (f0 - f1)
                     } else {
@@ -1005,8 +932,7 @@ where
                     t_est = t_est.min(t);
                 }
             }
-            for (a, &(i, k, h0, hd0)) in free0.iter().enumerate() {
-                let _ = a;
+            for &(i, k, h0, hd0) in &free0 {
                 let d = Self::separation(&trial.pos, trial.bx, i, k);
                 let h1 = d.norm() - self.radii[i as usize] - self.radii[k as usize];
                 if h1 < -eh && h1 < h0 {
@@ -1034,18 +960,18 @@ where
             };
         };
         // accept; contacts whose force came down to zero open
-        let opening: Vec<usize> = (0..self.contacts.len())
+        let opening: Vec<usize> = (0..self.net.len())
             .filter(|&c| {
-                trial.forces[c] <= ftol && (shortened_by[c] || trial.forces[c] < self.forces[c])
+                self.mask[c] && trial.forces[c] <= ftol && (shortened_by[c] || trial.forces[c] < self.fnet[c])
             })
             .collect();
         self.pos = trial.pos;
         self.bx = trial.bx;
-        self.geo = trial.geo;
-        self.forces = trial.forces;
+        self.ngeo = trial.geo;
+        self.fnet = trial.forces;
         self.nlist.affine += dt * (1.0 + self.kappa.abs().max(trial.kappa.abs()));
         self.kappa = trial.kappa;
-        self.vna = trial.vna;
+        self.commit();
         for (u, d) in self.nlist.u.iter_mut().zip(&trial.du) {
             *u += d;
         }
@@ -1069,9 +995,10 @@ where
         1e-12 * (1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max))
     }
 
-    /// A free pair at (or within the tolerance of) contact and approaching.
+    /// A free pair at (or within the tolerance of) contact and approaching; when overlapping
+    /// by round-off, any approach counts.
     fn is_colliding(&self, h: f64, hd: f64) -> bool {
-        h < self.acc.event_tol * self.mean_diameter && hd < -self.velocity_tol()
+        h < self.acc.event_tol * self.mean_diameter && (hd < -self.velocity_tol() || (h < 0.0 && hd < 0.0))
     }
 
     fn has_collision(&self, free: &[(u32, u32, f64, f64)]) -> bool {
@@ -1082,14 +1009,18 @@ where
     /// down to zero) and then the collisions pending at the current state.
     fn resolve_events(&mut self, opening: &[usize]) -> Result<()> {
         if !opening.is_empty() {
-            let before = self.contacts.clone();
-            let mut f0: Vec<f64> = self.forces.iter().map(|f| f.max(0.0)).collect();
-            let mut a0 = vec![true; before.len()];
+            // same pattern, the opening contacts start inactive: no new symbolic analysis
+            let before = self.net.clone();
+            let mut f0: Vec<f64> = self.fnet.iter().map(|f| f.max(0.0)).collect();
+            let mut a0 = self.mask.clone();
             for &c in opening {
                 f0[c] = 0.0;
                 a0[c] = false;
             }
-            let dropped = self.solve_lcp(before.clone(), f0, a0)?;
+            let mut dropped = self.solve_lcp(before.clone(), f0, a0)?;
+            dropped.extend(opening.iter().filter(|&&c| !self.mask[c]));
+            dropped.sort_unstable();
+            dropped.dedup();
             for c in dropped {
                 let (i, k) = before[c];
                 self.stats.openings += 1;
@@ -1108,17 +1039,22 @@ where
             }
             self.settle()?;
         }
+        // pairs that reached contact but carry no force (grazing within round-off) are not
+        // collisions; they are not tried again at this state
+        let mut grazing: Vec<(u32, u32)> = Vec::new();
         for _ in 0..(10 * self.pos.len() + 100) {
             let free = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
             // the most overlapping approaching pair first; ties by index (deterministic)
             let next = free
                 .iter()
-                .filter(|&&(_, _, h, hd)| self.is_colliding(h, hd))
+                .filter(|&&(i, k, h, hd)| self.is_colliding(h, hd) && !grazing.contains(&(i, k)))
                 .min_by(|a, b| a.2.total_cmp(&b.2).then((a.0, a.1).cmp(&(b.0, b.1))));
             let Some(&(i, k, _h, v_coll)) = next else {
                 return Ok(());
             };
-            self.collide(i, k, v_coll)?;
+            if !self.collide(i, k, v_coll)? {
+                grazing.push((i, k));
+            }
         }
         Err(AsmError::Numerical {
             strain: self.strain,
@@ -1127,7 +1063,8 @@ where
     }
 
     /// Resolves the collision of the pair (i, k) arriving at relative radial velocity `v_coll`.
-    fn collide(&mut self, i: u32, k: u32, v_coll: f64) -> Result<()> {
+    /// Returns false (and logs nothing) if the pair ends without a contact force.
+    fn collide(&mut self, i: u32, k: u32, v_coll: f64) -> Result<bool> {
         let mut cand = self.contacts.clone();
         let at = cand.binary_search(&(i, k)).unwrap_err();
         cand.insert(at, (i, k));
@@ -1141,7 +1078,8 @@ where
             .collect();
         // linear response on the network with every old contact kept (DESIGN §2)
         let geo = self.geometry(&self.pos, self.bx, &cand);
-        let j = self.factor(&cand, &geo, self.epoch);
+        let all = vec![true; cand.len()];
+        let j = self.factor(&cand, &all, &geo, self.epoch);
         let mut x = vec![0.0; cand.len()];
         x[at] = 1.0;
         self.cache[j].0.solve_in_place(&mut x);
@@ -1152,8 +1090,11 @@ where
         let delta_sigma =
             -geo.gamma.iter().zip(&df).map(|(g, d)| g * d).sum::<f64>() / self.volume();
         // the real post-collision state
-        let a0 = vec![true; cand.len()];
-        self.solve_lcp(cand, f0, a0)?;
+        self.solve_lcp(cand, f0, all)?;
+        if !self.is_contact((i, k)) {
+            self.settle()?;
+            return Ok(false);
+        }
         let opened: Vec<(u32, u32, f64)> = before
             .iter()
             .filter(|(p, _)| !self.is_contact(*p))
@@ -1174,7 +1115,7 @@ where
             delta_sigma,
             opened,
         });
-        Ok(())
+        Ok(true)
     }
 }
 

@@ -145,13 +145,15 @@ impl NMatrix {
     }
 
     /// Fills $N$ from the contact normals (`normals[c]` is $n_c$, flat, `d` components each)
-    /// and factorises it numerically.
+    /// and factorises it numerically. Contacts with `mask[c] == false` are decoupled (unit
+    /// diagonal, no coupling), so that a network with contacts removed reuses the symbolic
+    /// factor of the full pattern; right-hand sides must be zero there.
     ///
     /// A singular $N$ (redundant contacts, states of self-stress) has pivots that vanish up to
     /// round-off. These are replaced by [`PIVOT_DELTA`], which drops the redundant constraint:
     /// the solution is then one valid force set among many (forces on redundant contacts ≈ 0)
     /// and the velocities, which are unique, are exact.
-    pub fn factor(&mut self, normals: &[f64], d: usize) {
+    pub fn factor(&mut self, normals: &[f64], d: usize, mask: &[bool]) {
         self.factored = false;
         let m = self.pairs.len();
         if m == 0 {
@@ -159,6 +161,10 @@ impl NMatrix {
             return;
         }
         for (v, f) in self.values.iter_mut().zip(&self.fill) {
+            if !(mask[f.a as usize] && mask[f.b as usize]) {
+                *v = if f.a == f.b { 1.0 } else { 0.0 };
+                continue;
+            }
             let (a, b) = (f.a as usize * d, f.b as usize * d);
             let dot: f64 = (0..d).map(|x| normals[a + x] * normals[b + x]).sum();
             *v = if f.a == f.b { 2.0 * dot } else { f.sign * dot };
@@ -251,7 +257,7 @@ mod tests {
             normals.extend([t.cos(), t.sin()]);
         }
         let mut n = NMatrix::new(&pairs, 5);
-        n.factor(&normals, 2);
+        n.factor(&normals, 2, &vec![true; pairs.len()]);
         let dense = dense_n(&pairs, &normals, 2, 5);
         let b: Vec<f64> = (0..pairs.len()).map(|c| 1.0 + c as f64).collect();
         let mut x = b.clone();
@@ -278,7 +284,7 @@ mod tests {
         let pairs = vec![(0, 1), (1, 2), (0, 2)];
         let normals = vec![1.0, 0.0, 1.0, 0.0, 1.0, 0.0];
         let mut n = NMatrix::new(&pairs, 3);
-        n.factor(&normals, 2);
+        n.factor(&normals, 2, &vec![true; pairs.len()]);
         // right-hand side in the range of N: b = N x0
         let x0 = [1.0, 2.0, 0.5];
         let mut b = vec![0.0; 3];

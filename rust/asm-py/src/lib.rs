@@ -1,1 +1,435 @@
+//! Thin pyo3 binding of asm-core: the private module `asm_rs._asm_rs`. The typed Python API
+//! lives in the `asm_rs` package; this crate only converts arrays and errors.
 
+use asm_core::{
+    prepare, Accuracy, AsmError, BroadPhase, Dim, Ensemble, EventKind, PrepareParams, Simulation, Sizes, Target,
+};
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::exceptions::PyRuntimeError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyType};
+
+/// Maps each core error to its own exception class of `asm_rs.errors`.
+fn to_pyerr(py: Python<'_>, e: AsmError) -> PyErr {
+    let name = match &e {
+        AsmError::InvalidInput { .. } => "InputError",
+        AsmError::Overlap { .. } => "OverlapError",
+        AsmError::PackingFractionUnreachable { .. } => "UnreachableError",
+        AsmError::Numerical { .. } => "NumericalError",
+        _ => "AsmError",
+    };
+    let msg = e.to_string();
+    match py.import("asm_rs.errors").and_then(|m| m.getattr(name)).and_then(|t| Ok(t.cast_into::<PyType>()?)) {
+        Ok(ty) => PyErr::from_type(ty, msg),
+        Err(_) => PyRuntimeError::new_err(msg),
+    }
+}
+
+/// Object-safe view of `Simulation<D>` with flat arrays, so that one Python class serves both
+/// dimensions without copying the engine's API per dimension.
+trait AnySim: Send + Sync {
+    fn dim(&self) -> usize;
+    fn run(&mut self, strain: f64) -> asm_core::Result<()>;
+    fn sim_n(&self) -> usize;
+    fn strain(&self) -> f64;
+    fn positions(&self) -> Vec<f64>;
+    fn velocities(&self) -> Vec<f64>;
+    fn nonaffine(&self) -> Vec<f64>;
+    fn radii(&self) -> Vec<f64>;
+    fn box_length(&self) -> f64;
+    fn offset(&self) -> f64;
+    fn contacts(&self) -> Vec<i64>;
+    fn forces(&self) -> Vec<f64>;
+    fn gaps(&self) -> Vec<f64>;
+    fn pressure(&self) -> f64;
+    fn shear_stress(&self) -> f64;
+    fn packing_fraction(&self) -> f64;
+    fn kappa(&self) -> f64;
+    fn ensemble(&self) -> Ensemble;
+    fn accuracy(&self) -> Accuracy;
+    fn triplets(&self) -> Vec<(usize, usize, f64)>;
+    fn events(&self) -> &[asm_core::Event];
+    fn stats(&self) -> asm_core::Stats;
+}
+
+impl<const D: usize> AnySim for Simulation<D>
+where
+    Dim<D>: BroadPhase,
+{
+    fn dim(&self) -> usize {
+        D
+    }
+    fn run(&mut self, strain: f64) -> asm_core::Result<()> {
+        Simulation::run(self, strain)
+    }
+    fn sim_n(&self) -> usize {
+        self.n()
+    }
+    fn strain(&self) -> f64 {
+        Simulation::strain(self)
+    }
+    fn positions(&self) -> Vec<f64> {
+        Simulation::positions(self).concat()
+    }
+    fn velocities(&self) -> Vec<f64> {
+        Simulation::velocities(self).concat()
+    }
+    fn nonaffine(&self) -> Vec<f64> {
+        self.nonaffine_velocities().concat()
+    }
+    fn radii(&self) -> Vec<f64> {
+        Simulation::radii(self).to_vec()
+    }
+    fn box_length(&self) -> f64 {
+        Simulation::box_length(self)
+    }
+    fn offset(&self) -> f64 {
+        self.lees_edwards_offset()
+    }
+    fn contacts(&self) -> Vec<i64> {
+        Simulation::contacts(self).iter().flat_map(|&(i, k)| [i as i64, k as i64]).collect()
+    }
+    fn forces(&self) -> Vec<f64> {
+        Simulation::forces(self).to_vec()
+    }
+    fn gaps(&self) -> Vec<f64> {
+        self.contact_gaps().to_vec()
+    }
+    fn pressure(&self) -> f64 {
+        Simulation::pressure(self)
+    }
+    fn shear_stress(&self) -> f64 {
+        Simulation::shear_stress(self)
+    }
+    fn packing_fraction(&self) -> f64 {
+        Simulation::packing_fraction(self)
+    }
+    fn kappa(&self) -> f64 {
+        self.dilation_rate()
+    }
+    fn ensemble(&self) -> Ensemble {
+        Simulation::ensemble(self)
+    }
+    fn accuracy(&self) -> Accuracy {
+        Simulation::accuracy(self)
+    }
+    fn triplets(&self) -> Vec<(usize, usize, f64)> {
+        self.constraint_triplets()
+    }
+    fn events(&self) -> &[asm_core::Event] {
+        Simulation::events(self)
+    }
+    fn stats(&self) -> asm_core::Stats {
+        Simulation::stats(self)
+    }
+}
+
+fn ensemble_of(ensemble: &str, pressure: Option<f64>, max_compression_rate: f64) -> Result<Ensemble, AsmError> {
+    match (ensemble, pressure) {
+        ("volume", None) => Ok(Ensemble::Volume),
+        ("volume", Some(p)) => Err(AsmError::invalid("pressure", p, "None when ensemble=\"volume\"")),
+        ("pressure", Some(target)) => Ok(Ensemble::Pressure { target, max_compression_rate }),
+        ("pressure", None) => Err(AsmError::invalid("pressure", "None", "a finite number > 0 when ensemble=\"pressure\"")),
+        (other, _) => Err(AsmError::invalid("ensemble", format!("{other:?}"), "\"volume\" or \"pressure\"")),
+    }
+}
+
+fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
+    let mut a = Accuracy::default();
+    if let Some(d) = acc {
+        for (k, v) in d.iter() {
+            let key: String = k.extract()?;
+            let val: f64 = v.extract()?;
+            match key.as_str() {
+                "max_step" => a.max_step = val,
+                "max_displacement" => a.max_displacement = val,
+                "event_tol" => a.event_tol = val,
+                "force_tol" => a.force_tol = val,
+                "projection_tol" => a.projection_tol = val,
+                "skin" => a.skin = val,
+                _ => {
+                    return Err(to_pyerr(
+                        d.py(),
+                        AsmError::invalid(
+                            "accuracy",
+                            format!("{key:?}"),
+                            "keys max_step, max_displacement, event_tol, force_tol, projection_tol, skin",
+                        ),
+                    ))
+                }
+            }
+        }
+    }
+    Ok(a)
+}
+
+/// The compiled engine behind `asm_rs.Simulation` (2D or 3D, chosen at construction).
+#[pyclass(module = "asm_rs._asm_rs", name = "_Simulation")]
+struct PySimulation {
+    inner: Box<dyn AnySim>,
+}
+
+fn from_state_dim<const D: usize>(
+    pos: &[f64],
+    radii: Vec<f64>,
+    l: f64,
+    off: f64,
+    ens: Ensemble,
+    acc: Accuracy,
+) -> asm_core::Result<Box<dyn AnySim>>
+where
+    Dim<D>: BroadPhase,
+{
+    let p: Vec<[f64; D]> = pos.chunks_exact(D).map(|c| c.try_into().unwrap()).collect();
+    Ok(Box::new(Simulation::<D>::from_state(p, radii, l, off, ens, acc)?))
+}
+
+#[pymethods]
+impl PySimulation {
+    #[staticmethod]
+    #[pyo3(signature = (positions, radii, box_length, lees_edwards_offset, ensemble, pressure, max_compression_rate, accuracy=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn from_state(
+        py: Python<'_>,
+        positions: PyReadonlyArray2<'_, f64>,
+        radii: PyReadonlyArray1<'_, f64>,
+        box_length: f64,
+        lees_edwards_offset: f64,
+        ensemble: &str,
+        pressure: Option<f64>,
+        max_compression_rate: f64,
+        accuracy: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let shape = positions.as_array().shape().to_vec();
+        let pos: Vec<f64> = positions.as_array().iter().cloned().collect();
+        let radii: Vec<f64> = radii.as_array().iter().cloned().collect();
+        let acc = accuracy_of(accuracy)?;
+        let ens = ensemble_of(ensemble, pressure, max_compression_rate).map_err(|e| to_pyerr(py, e))?;
+        let r = py.detach(|| match shape[1] {
+            2 => from_state_dim::<2>(&pos, radii, box_length, lees_edwards_offset, ens, acc),
+            3 => from_state_dim::<3>(&pos, radii, box_length, lees_edwards_offset, ens, acc),
+            d => Err(AsmError::invalid("positions", format!("shape (N, {d})"), "shape (N, 2) or (N, 3)")),
+        });
+        Ok(PySimulation { inner: r.map_err(|e| to_pyerr(py, e))? })
+    }
+
+    #[staticmethod]
+    #[pyo3(signature = (dim, n, pressure, phi, sizes, size_ratio, seed, max_compression_rate, equilibration_strain, accuracy=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn prepare(
+        py: Python<'_>,
+        dim: usize,
+        n: usize,
+        pressure: Option<f64>,
+        phi: Option<f64>,
+        sizes: &str,
+        size_ratio: f64,
+        seed: u64,
+        max_compression_rate: f64,
+        equilibration_strain: f64,
+        accuracy: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let err = |e| to_pyerr(py, e);
+        let target = match (pressure, phi) {
+            (Some(p), None) => Target::Pressure(p),
+            (None, Some(f)) => Target::PackingFraction(f),
+            _ => {
+                return Err(err(AsmError::invalid(
+                    "pressure/phi",
+                    format!("pressure={pressure:?}, phi={phi:?}"),
+                    "exactly one of pressure and phi",
+                )))
+            }
+        };
+        let sizes = match sizes {
+            "monodisperse" => Sizes::Monodisperse,
+            "bidisperse" => Sizes::Bidisperse { ratio: size_ratio },
+            "polydisperse" => Sizes::Polydisperse { ratio: size_ratio },
+            s => {
+                return Err(err(AsmError::invalid(
+                    "sizes",
+                    format!("{s:?}"),
+                    "\"monodisperse\", \"bidisperse\" or \"polydisperse\"",
+                )))
+            }
+        };
+        let params = PrepareParams {
+            n,
+            sizes,
+            target,
+            seed,
+            max_compression_rate,
+            equilibration_strain,
+            accuracy: accuracy_of(accuracy)?,
+        };
+        let r: asm_core::Result<Box<dyn AnySim>> = py.detach(|| match dim {
+            2 => Ok(Box::new(prepare::<2>(&params)?) as Box<dyn AnySim>),
+            3 => Ok(Box::new(prepare::<3>(&params)?) as Box<dyn AnySim>),
+            d => Err(AsmError::invalid("dim", d, "2 or 3")),
+        });
+        Ok(PySimulation { inner: r.map_err(err)? })
+    }
+
+    /// Advances by `strain`, releasing the GIL.
+    fn run(&mut self, py: Python<'_>, strain: f64) -> PyResult<()> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.run(strain)).map_err(|e| to_pyerr(py, e))
+    }
+
+    #[getter]
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+    #[getter]
+    fn n(&self) -> usize {
+        self.inner.sim_n()
+    }
+    #[getter]
+    fn strain(&self) -> f64 {
+        self.inner.strain()
+    }
+    #[getter]
+    fn positions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        flat2(py, self.inner.positions(), self.inner.dim())
+    }
+    #[getter]
+    fn velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        flat2(py, self.inner.velocities(), self.inner.dim())
+    }
+    #[getter]
+    fn nonaffine_velocities<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        flat2(py, self.inner.nonaffine(), self.inner.dim())
+    }
+    #[getter]
+    fn radii<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_vec(py, self.inner.radii())
+    }
+    #[getter]
+    fn box_length(&self) -> f64 {
+        self.inner.box_length()
+    }
+    #[getter]
+    fn lees_edwards_offset(&self) -> f64 {
+        self.inner.offset()
+    }
+    #[getter]
+    fn contacts<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(PyArray1::from_vec(py, self.inner.contacts()).reshape([self.inner.forces().len(), 2])?.into_any())
+    }
+    #[getter]
+    fn forces<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_vec(py, self.inner.forces())
+    }
+    #[getter]
+    fn contact_gaps<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_vec(py, self.inner.gaps())
+    }
+    #[getter]
+    fn pressure(&self) -> f64 {
+        self.inner.pressure()
+    }
+    #[getter]
+    fn shear_stress(&self) -> f64 {
+        self.inner.shear_stress()
+    }
+    #[getter]
+    fn packing_fraction(&self) -> f64 {
+        self.inner.packing_fraction()
+    }
+    #[getter]
+    fn dilation_rate(&self) -> f64 {
+        self.inner.kappa()
+    }
+    #[getter]
+    fn ensemble(&self) -> &'static str {
+        match self.inner.ensemble() {
+            Ensemble::Pressure { .. } => "pressure",
+            _ => "volume",
+        }
+    }
+    #[getter]
+    fn target_pressure(&self) -> Option<f64> {
+        match self.inner.ensemble() {
+            Ensemble::Pressure { target, .. } => Some(target),
+            _ => None,
+        }
+    }
+    #[getter]
+    fn max_compression_rate(&self) -> Option<f64> {
+        match self.inner.ensemble() {
+            Ensemble::Pressure { max_compression_rate, .. } => Some(max_compression_rate),
+            _ => None,
+        }
+    }
+    /// Accuracy knobs as a dict.
+    fn accuracy<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let a = self.inner.accuracy();
+        let d = PyDict::new(py);
+        d.set_item("max_step", a.max_step)?;
+        d.set_item("max_displacement", a.max_displacement)?;
+        d.set_item("event_tol", a.event_tol)?;
+        d.set_item("force_tol", a.force_tol)?;
+        d.set_item("projection_tol", a.projection_tol)?;
+        d.set_item("skin", a.skin)?;
+        Ok(d)
+    }
+    /// (rows, cols, values) of S.
+    fn constraint_triplets<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f64>>) {
+        let t = self.inner.triplets();
+        (
+            PyArray1::from_vec(py, t.iter().map(|x| x.0 as i64).collect()),
+            PyArray1::from_vec(py, t.iter().map(|x| x.1 as i64).collect()),
+            PyArray1::from_vec(py, t.iter().map(|x| x.2).collect()),
+        )
+    }
+    /// Event columns as a dict of NumPy arrays (NaN where a column does not apply).
+    fn event_columns<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let ev = self.inner.events();
+        let d = PyDict::new(py);
+        let col = |f: &dyn Fn(&asm_core::Event) -> f64| PyArray1::from_vec(py, ev.iter().map(f).collect());
+        d.set_item("is_collision", PyArray1::from_vec(py, ev.iter().map(|e| e.kind == EventKind::Collision).collect()))?;
+        d.set_item("strain", col(&|e| e.strain))?;
+        d.set_item("i", PyArray1::from_vec(py, ev.iter().map(|e| e.i as i64).collect()))?;
+        d.set_item("k", PyArray1::from_vec(py, ev.iter().map(|e| e.k as i64).collect()))?;
+        d.set_item("v_coll", col(&|e| e.v_coll))?;
+        d.set_item("f_coll", col(&|e| e.f_coll))?;
+        d.set_item("omega_v", col(&|e| e.omega_v))?;
+        d.set_item("omega_c", col(&|e| e.omega_c))?;
+        d.set_item("delta_sigma", col(&|e| e.delta_sigma))?;
+        d.set_item("n_opened", PyArray1::from_vec(py, ev.iter().map(|e| e.opened.len() as i64).collect()))?;
+        let f_open: Vec<Vec<f64>> = ev.iter().map(|e| e.opened.iter().map(|o| o.2).collect()).collect();
+        d.set_item("f_open", f_open)?;
+        Ok(d)
+    }
+    /// Work counters as a dict.
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.inner.stats();
+        let d = PyDict::new(py);
+        d.set_item("collisions", s.collisions)?;
+        d.set_item("openings", s.openings)?;
+        d.set_item("steps", s.steps)?;
+        d.set_item("rejected_steps", s.rejected_steps)?;
+        d.set_item("lcp_iterations", s.lcp_iterations)?;
+        d.set_item("neighbour_rebuilds", s.neighbour_rebuilds)?;
+        d.set_item("symbolic_factorizations", s.symbolic)?;
+        d.set_item("numeric_factorizations", s.numeric)?;
+        d.set_item("solves", s.solves)?;
+        Ok(d)
+    }
+}
+
+fn flat2<'py>(py: Python<'py>, v: Vec<f64>, d: usize) -> PyResult<Bound<'py, PyAny>> {
+    let n = v.len() / d;
+    Ok(PyArray1::from_vec(py, v).reshape([n, d])?.into_any())
+}
+
+/// The compiled module `asm_rs._asm_rs`.
+#[pymodule]
+fn _asm_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PySimulation>()?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

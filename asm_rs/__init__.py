@@ -1,0 +1,24 @@
+"""asm_rs: the affine solvent model of dense suspension flow near jamming.
+
+N frictionless hard disks or spheres in a viscous solvent under simple shear, overdamped,
+with exact hard contacts; every collision is an event with its linear-response observables.
+"""
+
+from __future__ import annotations
+
+from . import errors
+from ._asm_rs import __version__
+from ._simulation import Accuracy, Simulation
+from .errors import AsmError, InputError, NumericalError, OverlapError, UnreachableError
+
+__all__ = [
+    "__version__",
+    "Accuracy",
+    "AsmError",
+    "InputError",
+    "NumericalError",
+    "OverlapError",
+    "Simulation",
+    "UnreachableError",
+    "errors",
+]

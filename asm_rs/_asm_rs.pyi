@@ -1,0 +1,60 @@
+"""Type stub of the compiled module (private: use asm_rs.Simulation)."""
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class _Simulation:
+    @staticmethod
+    def from_state(
+        positions: npt.NDArray[np.float64],
+        radii: npt.NDArray[np.float64],
+        box_length: float,
+        lees_edwards_offset: float,
+        ensemble: str,
+        pressure: float | None,
+        max_compression_rate: float,
+        accuracy: dict[str, float] | None = None,
+    ) -> _Simulation: ...
+    @staticmethod
+    def prepare(
+        dim: int,
+        n: int,
+        pressure: float | None,
+        phi: float | None,
+        sizes: str,
+        size_ratio: float,
+        seed: int,
+        max_compression_rate: float,
+        equilibration_strain: float,
+        accuracy: dict[str, float] | None = None,
+    ) -> _Simulation: ...
+    def run(self, strain: float) -> None: ...
+    dim: int
+    n: int
+    strain: float
+    positions: npt.NDArray[np.float64]
+    velocities: npt.NDArray[np.float64]
+    nonaffine_velocities: npt.NDArray[np.float64]
+    radii: npt.NDArray[np.float64]
+    box_length: float
+    lees_edwards_offset: float
+    contacts: npt.NDArray[np.int64]
+    forces: npt.NDArray[np.float64]
+    contact_gaps: npt.NDArray[np.float64]
+    pressure: float
+    shear_stress: float
+    packing_fraction: float
+    dilation_rate: float
+    ensemble: str
+    target_pressure: float | None
+    max_compression_rate: float | None
+    def accuracy(self) -> dict[str, float]: ...
+    def constraint_triplets(
+        self,
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]: ...
+    def event_columns(self) -> dict[str, Any]: ...
+    def stats(self) -> dict[str, int]: ...

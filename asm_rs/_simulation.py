@@ -1,0 +1,302 @@
+"""The typed Python face of the engine."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, TypedDict
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import scipy.sparse as sp
+
+from . import _asm_rs
+from .errors import InputError
+
+__all__ = ["Simulation", "Accuracy"]
+
+Ensemble = Literal["volume", "pressure"]
+Sizes = Literal["monodisperse", "bidisperse", "polydisperse"]
+
+
+class Accuracy(TypedDict, total=False):
+    """Accuracy knobs (units: strain and mean diameters); defaults in the README."""
+
+    max_step: float
+    max_displacement: float
+    event_tol: float
+    force_tol: float
+    projection_tol: float
+    skin: float
+
+
+EVENT_SCHEMA = pa.schema(
+    [
+        ("kind", pa.string()),
+        ("strain", pa.float64()),
+        ("i", pa.int64()),
+        ("k", pa.int64()),
+        ("v_coll", pa.float64()),
+        ("f_coll", pa.float64()),
+        ("omega_v", pa.float64()),
+        ("omega_c", pa.float64()),
+        ("delta_sigma", pa.float64()),
+        ("n_opened", pa.int64()),
+        ("f_open", pa.list_(pa.float64())),
+    ]
+)
+
+
+def _float_array(value: object, field: str, ndim: int) -> npt.NDArray[np.float64]:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "fiu":
+        raise InputError(f"invalid {field} dtype = {arr.dtype}: allowed is a real numeric dtype (float64)")
+    if arr.ndim != ndim:
+        shape = "(N, D) with D = 2 or 3" if ndim == 2 else "(N,)"
+        raise InputError(f"invalid {field} shape = {arr.shape}: allowed is {shape}")
+    return np.ascontiguousarray(arr, dtype=np.float64)
+
+
+def _finite_number(value: object, field: str) -> float:
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(f"invalid {field} = {value!r}: allowed is a finite number") from None
+    if not math.isfinite(x):
+        raise InputError(f"invalid {field} = {x}: allowed is a finite number")
+    return x
+
+
+class Simulation:
+    """N frictionless hard disks (D = 2) or spheres (D = 3) in a viscous solvent under simple
+    shear, overdamped, with exact hard contacts (the affine solvent model).
+
+    Units: mean diameter 1, solvent viscosity 1, shear rate 1, so time equals strain. Build one
+    with :meth:`from_state` or :meth:`prepare`, then :meth:`run`.
+    """
+
+    __slots__ = ("_sim",)
+
+    def __init__(self, _sim: _asm_rs._Simulation) -> None:
+        self._sim = _sim
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_state(
+        cls,
+        positions: npt.ArrayLike,
+        radii: npt.ArrayLike,
+        box_length: float,
+        *,
+        lees_edwards_offset: float = 0.0,
+        ensemble: Ensemble = "volume",
+        pressure: float | None = None,
+        max_compression_rate: float = 0.1,
+        accuracy: Accuracy | None = None,
+    ) -> Simulation:
+        """An explicit configuration: ``positions`` (N, D) float64 with D = 2 or 3, ``radii``
+        (N,), a periodic box of side ``box_length`` with Lees–Edwards offset (the image one box
+        up in y sits at x + offset). Touching pairs (|gap| ≤ 1e-9 diameters) start in contact.
+        ``ensemble="pressure"`` needs ``pressure`` (the target p*)."""
+        pos = _float_array(positions, "positions", 2)
+        if pos.shape[1] not in (2, 3):
+            raise InputError(f"invalid positions shape = {pos.shape}: allowed is (N, 2) or (N, 3)")
+        rad = _float_array(radii, "radii", 1)
+        if rad.shape[0] != pos.shape[0]:
+            raise InputError(
+                f"invalid radii length = {rad.shape[0]}: allowed is {pos.shape[0]}, one per particle"
+            )
+        box = _finite_number(box_length, "box_length")
+        off = _finite_number(lees_edwards_offset, "lees_edwards_offset")
+        p = None if pressure is None else _finite_number(pressure, "pressure")
+        rate = _finite_number(max_compression_rate, "max_compression_rate")
+        return cls(
+            _asm_rs._Simulation.from_state(pos, rad, box, off, ensemble, p, rate, dict(accuracy or {}))
+        )
+
+    @classmethod
+    def prepare(
+        cls,
+        *,
+        dim: Literal[2, 3],
+        n: int,
+        pressure: float | None = None,
+        phi: float | None = None,
+        sizes: Sizes = "bidisperse",
+        size_ratio: float = 1.4,
+        seed: int,
+        max_compression_rate: float = 0.1,
+        equilibration_strain: float = 1.0,
+        accuracy: Accuracy | None = None,
+    ) -> Simulation:
+        """A sheared steady state prepared from a seeded random dilute start: compressed under
+        shear at a bounded rate to ``pressure`` (the run then stays at constant pressure) or
+        to ``phi`` (then constant volume), then sheared by ``equilibration_strain``. The result
+        has strain 0 and an empty event log. Same seed and build give the same state."""
+        if dim not in (2, 3):
+            raise InputError(f"invalid dim = {dim!r}: allowed is 2 or 3")
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
+            raise InputError(f"invalid n = {n!r}: allowed is an integer >= 2")
+        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**64:
+            raise InputError(f"invalid seed = {seed!r}: allowed is an integer in [0, 2**64)")
+        p = None if pressure is None else _finite_number(pressure, "pressure")
+        f = None if phi is None else _finite_number(phi, "phi")
+        return cls(
+            _asm_rs._Simulation.prepare(
+                int(dim),
+                int(n),
+                p,
+                f,
+                sizes,
+                _finite_number(size_ratio, "size_ratio"),
+                int(seed),
+                _finite_number(max_compression_rate, "max_compression_rate"),
+                _finite_number(equilibration_strain, "equilibration_strain"),
+                dict(accuracy or {}),
+            )
+        )
+
+    # ------------------------------------------------------------------ dynamics
+
+    def run(self, strain: float) -> Simulation:
+        """Advances by ``strain`` (≥ 0), resolving every collision and opening on the way.
+        Returns ``self``. On a :class:`~asm_rs.NumericalError` the state is the last
+        consistent one reached."""
+        self._sim.run(_finite_number(strain, "strain"))
+        return self
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension D."""
+        return self._sim.dim
+
+    @property
+    def n(self) -> int:
+        """Number of particles."""
+        return self._sim.n
+
+    @property
+    def strain(self) -> float:
+        """Accumulated strain since construction (or since the end of :meth:`prepare`)."""
+        return self._sim.strain
+
+    @property
+    def positions(self) -> npt.NDArray[np.float64]:
+        """(N, D) positions, wrapped into the box [0, L)^D."""
+        return self._sim.positions
+
+    @property
+    def radii(self) -> npt.NDArray[np.float64]:
+        """(N,) radii."""
+        return self._sim.radii
+
+    @property
+    def box_length(self) -> float:
+        """Box side L."""
+        return self._sim.box_length
+
+    @property
+    def lees_edwards_offset(self) -> float:
+        """Lees–Edwards offset δx in [0, L): the image one box up in y sits at x + δx."""
+        return self._sim.lees_edwards_offset
+
+    @property
+    def contacts(self) -> npt.NDArray[np.int64]:
+        """(N_c, 2) contact pairs (i, k), i < k; the normal points from i to the minimum
+        image of k."""
+        return self._sim.contacts
+
+    @property
+    def forces(self) -> npt.NDArray[np.float64]:
+        """(N_c,) contact forces (repulsive positive), in the order of :attr:`contacts`."""
+        return self._sim.forces
+
+    @property
+    def contact_gaps(self) -> npt.NDArray[np.float64]:
+        """(N_c,) gaps of the contacts (zero up to the projection tolerance)."""
+        return self._sim.contact_gaps
+
+    @property
+    def velocities(self) -> npt.NDArray[np.float64]:
+        """(N, D) velocities V = V^f + Sᵀf."""
+        return self._sim.velocities
+
+    @property
+    def nonaffine_velocities(self) -> npt.NDArray[np.float64]:
+        """(N, D) non-affine velocities V − V^f = Sᵀf."""
+        return self._sim.nonaffine_velocities
+
+    @property
+    def pressure(self) -> float:
+        """p = ⟨r|f⟩ / (DΩ)."""
+        return self._sim.pressure
+
+    @property
+    def shear_stress(self) -> float:
+        """σ = −⟨γ|f⟩ / Ω."""
+        return self._sim.shear_stress
+
+    @property
+    def packing_fraction(self) -> float:
+        """φ, the volume fraction of the particles."""
+        return self._sim.packing_fraction
+
+    @property
+    def dilation_rate(self) -> float:
+        """κ, the dilation rate of the box per unit strain (0 at constant volume)."""
+        return self._sim.dilation_rate
+
+    @property
+    def ensemble(self) -> Ensemble:
+        """"volume" or "pressure"."""
+        return self._sim.ensemble  # type: ignore[return-value]
+
+    @property
+    def target_pressure(self) -> float | None:
+        """p* at constant pressure, else None."""
+        return self._sim.target_pressure
+
+    @property
+    def accuracy(self) -> Accuracy:
+        """The accuracy knobs in force."""
+        return Accuracy(**self._sim.accuracy())
+
+    def constraint_matrix(self) -> sp.csr_matrix:
+        """S as a (N_c × ND) CSR matrix, rows in the order of :attr:`contacts`: row c holds
+        +n_c in k's block and −n_c in i's block."""
+        rows, cols, vals = self._sim.constraint_triplets()
+        shape = (len(self.forces), self.n * self.dim)
+        return sp.csr_matrix((vals, (rows, cols)), shape=shape)
+
+    def events(self) -> pa.Table:
+        """One row per event so far: ``kind`` ("collision" or "opening"), ``strain``, the pair
+        ``i``, ``k`` and, for collisions (null for openings), ``v_coll`` (negative:
+        approaching), ``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma``, ``n_opened`` and
+        ``f_open`` (forces of the opened contacts just before the collision)."""
+        c = self._sim.event_columns()
+        coll = c["is_collision"]
+        mask = ~coll
+        cols: dict[str, pa.Array] = {
+            "kind": pa.array(np.where(coll, "collision", "opening").tolist(), pa.string()),
+            "strain": pa.array(c["strain"]),
+            "i": pa.array(c["i"]),
+            "k": pa.array(c["k"]),
+        }
+        for name in ("v_coll", "f_coll", "omega_v", "omega_c", "delta_sigma", "n_opened"):
+            cols[name] = pa.array(c[name], mask=mask)
+        cols["f_open"] = pa.array([v if is_c else None for v, is_c in zip(c["f_open"], coll)], pa.list_(pa.float64()))
+        return pa.Table.from_pydict(cols, schema=EVENT_SCHEMA)
+
+    def stats(self) -> dict[str, int]:
+        """Work counters: collisions, openings, steps, rejected steps, LCP iterations,
+        neighbour-list rebuilds, symbolic and numeric factorisations of N, and solves."""
+        return dict(self._sim.stats())
+
+    def __repr__(self) -> str:
+        return (
+            f"Simulation(dim={self.dim}, n={self.n}, ensemble={self.ensemble!r}, strain={self.strain:.6g}, "
+            f"phi={self.packing_fraction:.6g}, p={self.pressure:.6g}, contacts={len(self.forces)})"
+        )

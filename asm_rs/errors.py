@@ -1,0 +1,26 @@
+"""Exceptions raised by asm_rs. Every one derives from :class:`AsmError`."""
+
+from __future__ import annotations
+
+__all__ = ["AsmError", "InputError", "OverlapError", "UnreachableError", "NumericalError"]
+
+
+class AsmError(Exception):
+    """Base class of every asm_rs error."""
+
+
+class InputError(AsmError, ValueError):
+    """Bad input: the message names the field, the value given and what is allowed."""
+
+
+class OverlapError(InputError):
+    """Two particles of an initial configuration overlap."""
+
+
+class UnreachableError(InputError):
+    """A requested packing fraction lies beyond jamming for this preparation."""
+
+
+class NumericalError(AsmError, RuntimeError):
+    """A step could not be completed to the requested accuracy (the state is left as it was
+    at the last resolved event)."""
