@@ -751,7 +751,9 @@ where
         let (l0, o0) = (b0.length, b0.offset);
         let v0: Vec<Vect<D>> = self.pos.iter().zip(&self.vna).map(|(p, v)| self.vf(p, k0) + v).collect();
         let pos_s: Vec<Vect<D>> = self.pos.iter().zip(&v0).map(|(p, v)| p + v * dt).collect();
-        let bx_s = LeBox { length: l0 + dt * k0 * l0, offset: o0 + dt * (l0 + k0 * o0) };
+        // δx/L advances exactly by the strain, whatever the dilation
+        let l_s = l0 + dt * k0 * l0;
+        let bx_s = LeBox { length: l_s, offset: (o0 / l0 + dt) * l_s };
         self.epoch += 1;
         let geo_s = self.geometry(&pos_s, bx_s, &net);
         let j = self.factor(&net, &mask, &geo_s, self.epoch);
@@ -764,10 +766,8 @@ where
             pos1.push(self.pos[a] + (v0[a] + v_s) * (0.5 * dt));
             du.push((self.vna[a] + vna_s[a]) * (0.5 * dt));
         }
-        let bx1 = LeBox {
-            length: l0 + 0.5 * dt * (k0 * l0 + k_s * bx_s.length),
-            offset: o0 + 0.5 * dt * ((l0 + k0 * o0) + (bx_s.length + k_s * bx_s.offset)),
-        };
+        let l1 = l0 + 0.5 * dt * (k0 * l0 + k_s * l_s);
+        let bx1 = LeBox { length: l1, offset: (o0 / l0 + dt) * l1 };
         self.project(&mut pos1, bx1, &net, &mask, &mut du)?;
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &net);
@@ -885,10 +885,11 @@ where
             self.rebuild_neighbours();
         }
         let eh = self.acc.event_tol * self.mean_diameter;
-        let free0 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
-        // pending collisions at the current state
+        // pending collisions at the current state (pairs refused as grazing stay free)
+        let mut free0 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
         if self.has_collision(&free0) {
-            return self.resolve_events(&[]);
+            self.resolve_events(&[])?;
+            free0 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
         }
         let vmax = self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max);
         let amax = self.radii.iter().cloned().fold(0.0, f64::max);
@@ -937,7 +938,9 @@ where
                 let h1 = d.norm() - self.radii[i as usize] - self.radii[k as usize];
                 if h1 < -eh && h1 < h0 {
                     let hd1 = self.radial_velocity(&d, &trial.vna, trial.kappa, i, k);
-                    t_est = t_est.min(hermite_first_root(h0, hd0, h1, hd1, dt));
+                    // aim inside the tolerance band, below any round-off overlap already there
+                    let level = 0.5 * (h0.min(0.0) - eh);
+                    t_est = t_est.min(hermite_first_root(h0, hd0, h1, hd1, dt, level));
                 }
             }
             if t_est == f64::INFINITY {
@@ -1130,18 +1133,19 @@ fn subset(geo: &Geometry, idx: &[usize], d: usize) -> Geometry {
     g
 }
 
-/// First root in (0, dt] of the cubic Hermite interpolant of a gap with values `h0`, `h1`
-/// and slopes `d0`, `d1` at the ends (h0 ≥ 0 > h1 assumed; falls back to the secant).
-fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64) -> f64 {
+/// First time in (0, dt] at which the cubic Hermite interpolant of a gap (values `h0`, `h1`,
+/// slopes `d0`, `d1` at the ends) falls below `level` (h0 > level > h1 assumed; falls back to
+/// the secant).
+fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64, level: f64) -> f64 {
     let p = |s: f64| {
         let s2 = s * s;
         let s3 = s2 * s;
-        (2.0 * s3 - 3.0 * s2 + 1.0) * h0
+        -level + (2.0 * s3 - 3.0 * s2 + 1.0) * h0
             + (s3 - 2.0 * s2 + s) * dt * d0
             + (-2.0 * s3 + 3.0 * s2) * h1
             + (s3 - s2) * dt * d1
     };
-    if h0 <= 0.0 {
+    if h0 <= level {
         return 0.0;
     }
     let n = 16;
@@ -1156,7 +1160,7 @@ fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64) -> f64 {
         }
     }
     if p(hi) >= 0.0 {
-        return dt * h0 / (h0 - h1);
+        return dt * (h0 - level) / (h0 - h1);
     }
     for _ in 0..60 {
         let mid = 0.5 * (lo + hi);
@@ -1166,6 +1170,5 @@ fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64) -> f64 {
             hi = mid;
         }
     }
-    // land just past the root so that the event is inside its tolerance band
     dt * hi
 }
