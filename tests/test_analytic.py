@@ -20,6 +20,18 @@ L = 10.0
 ORIENT_TOL = 1e-8
 FORCE_RTOL = 1e-8
 EVENT_TOL = 1e-8
+# Heun's global error is O(max_step²): closed-form comparisons at 1e-8 need a small step.
+FINE = {"max_step": 1e-4}
+
+
+def force_tol(f_exp, sigma):
+    """1e-8 relative, floored at 1e-8 of the largest pair force σ/4.
+
+    Near the opening f ≈ −σ cot θ / 2 → 0, and an orientation error δ (held to
+    ORIENT_TOL) moves f by ≈ σδ/2: a pure relative criterion there would ask
+    for an orientation 1/|cot θ| times better than ORIENT_TOL.
+    """
+    return FORCE_RTOL * max(abs(f_exp), sigma / 4)
 
 
 def direction(theta, dim=2):
@@ -70,7 +82,7 @@ def rotating_pair(theta0, dim, radii=(0.5, 0.5)):
     c = np.full(dim, L / 2)
     d = a.sum() * direction(theta0, dim)
     R = np.array([c - d / 2, c + d / 2])
-    return asm_rs.Simulation.from_state(R, a, L), a.sum()
+    return asm_rs.Simulation.from_state(R, a, L, accuracy=FINE), a.sum()
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -100,13 +112,14 @@ def test_touching_pair_rotates_as_cot_theta0_plus_strain(dim, theta0, radii):
         d, n, f = pair_state(sim)
         assert np.linalg.norm(d) == pytest.approx(sigma, rel=1e-9)
         np.testing.assert_allclose(n, n_exp, atol=ORIENT_TOL, err_msg=f"strain {g}")
-        assert f == pytest.approx(f_exp, rel=FORCE_RTOL), f"strain {g}"
+        assert f == pytest.approx(f_exp, abs=force_tol(f_exp, sigma)), f"strain {g}"
         check_pair_velocities(sim, f, n)
         # Relative velocity is purely tangential: σ (sin³θ, −sin²θ cosθ).
         V = sim.velocities
         s, c = n_exp[1], n_exp[0]
         rel_exp = sigma * np.array([s**3, -(s**2) * c] + [0.0] * (dim - 2))
-        np.testing.assert_allclose(V[1] - V[0], rel_exp, atol=1e-8)
+        # |d rel_exp/dθ| ≤ 1.2 σ, and θ is held to ORIENT_TOL.
+        np.testing.assert_allclose(V[1] - V[0], rel_exp, atol=2 * ORIENT_TOL * sigma)
         # Centre of mass: y fixed, x advected by y_cm (forces cancel).
         R = sim.positions
         cm = dense.cluster_centre(R, L, sim.lees_edwards_offset)
@@ -159,7 +172,7 @@ def test_free_pair_collision_and_opening(dim, radii):
     d0 = np.zeros(dim)
     d0[0], d0[1] = dx0, dy
     R = np.array([c - d0 / 2, c + d0 / 2])
-    sim = asm_rs.Simulation.from_state(R, a, L)
+    sim = asm_rs.Simulation.from_state(R, a, L, accuracy=FINE)
     assert len(sim.contacts) == 0 or np.all(sim.forces == 0)
 
     # (dx0 + dy γ)² + dy² = σ², earliest root, approaching (dx < 0).
@@ -196,7 +209,8 @@ def test_free_pair_collision_and_opening(dim, radii):
     n_exp = expected_direction(cot, dim)
     d, n, f = pair_state(sim)
     np.testing.assert_allclose(n, n_exp, atol=ORIENT_TOL)
-    assert f == pytest.approx(-sigma * n_exp[0] * n_exp[1] / 2, rel=FORCE_RTOL)
+    f_exp = -sigma * n_exp[0] * n_exp[1] / 2
+    assert f == pytest.approx(f_exp, abs=force_tol(f_exp, sigma))
     check_pair_velocities(sim, f, n)
 
     # And it opens when cot θ reaches 0.
@@ -211,7 +225,7 @@ def test_free_pair_collision_and_opening(dim, radii):
 def test_pair_moving_apart_never_collides():
     # Same geometry mirrored (k to the right of i and above): separating.
     R = np.array([[5.0, 4.6], [6.5, 5.4]])
-    sim = asm_rs.Simulation.from_state(R, np.full(2, 0.5), L)
+    sim = asm_rs.Simulation.from_state(R, np.full(2, 0.5), L, accuracy=FINE)
     sim.run(3.0)
     assert rows(sim) == []
     d, _, _ = pair_state(sim)
@@ -238,7 +252,7 @@ def compressed_cluster(dim, n=4):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_isolated_cluster_centre_of_mass_follows_affine_flow(dim):
     R0, a, st = compressed_cluster(dim)
-    sim = asm_rs.Simulation.from_state(R0, a, L)
+    sim = asm_rs.Simulation.from_state(R0, a, L, accuracy=FINE)
     keys, fe, fd = dense.aligned_forces(sim.contacts, sim.forces, st["pairs"], st["f"])
     np.testing.assert_allclose(fe, fd, rtol=1e-10, atol=1e-12)
     assert np.max(np.abs(sim.nonaffine_velocities)) > 0.05  # not trivially affine

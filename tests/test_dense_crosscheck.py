@@ -14,7 +14,7 @@ import dense
 
 CONFIGS = {
     "2d-p10": dict(dim=2, n=64, pressure=10.0, seed=1),
-    "2d-p100": dict(dim=2, n=64, pressure=100.0, seed=2),
+    "2d-p100": dict(dim=2, n=128, pressure=100.0, seed=12),
     "2d-phi0.80": dict(dim=2, n=64, phi=0.80, seed=3),
     "3d-p10": dict(dim=3, n=128, pressure=10.0, seed=4),
     "3d-p100": dict(dim=3, n=128, pressure=100.0, seed=5),

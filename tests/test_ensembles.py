@@ -30,7 +30,7 @@ def kappa_from_active_set(s):
     return kappa, abs(s["target_pressure"] * D * omega / rNr) + abs(rNg / rNr)
 
 
-@pytest.mark.parametrize("dim, n", [(2, 64), (3, 128)])
+@pytest.mark.parametrize("dim, n", [(2, 256), (3, 128)])
 @pytest.mark.parametrize("p_target", [10.0, 100.0])
 def test_constant_pressure_holds_at_every_sample(dim, n, p_target):
     sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=p_target, seed=21, equilibration_strain=0.2)
@@ -66,6 +66,7 @@ def test_constant_volume_keeps_packing_fraction(dim, n, phi):
     assert sim.packing_fraction == pytest.approx(phi, rel=1e-10)
     L0 = sim.box_length
     phi0 = sim.packing_fraction
+    off0, strain0 = sim.lees_edwards_offset, sim.strain
     pressures = []
     for m in range(N_SAMPLES + 1):
         if m:
@@ -74,6 +75,8 @@ def test_constant_volume_keeps_packing_fraction(dim, n, phi):
         assert sim.box_length == L0
         assert abs(sim.packing_fraction - phi0) <= 1e-12 * phi0
         # Offset advances by L per unit strain (mod L).
+        diff = sim.lees_edwards_offset - off0 - (sim.strain - strain0) * L0
+        assert abs(diff - L0 * np.round(diff / L0)) < 1e-10 * L0
         pressures.append(sim.pressure)
     assert min(pressures) > 0
     assert np.ptp(pressures) > 0  # pressure is free to fluctuate here

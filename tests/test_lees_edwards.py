@@ -36,8 +36,8 @@ def pair_sims(theta0, where, dim=2, radii=(0.5, 0.5)):
     start = np.full(dim, L / 2)
     start[:2] = PLACEMENTS[where]
     across = dense.wrap_positions(np.array([start, start + d]), L, OFFSET)
-    s_in = asm_rs.Simulation.from_state(inside, a, L, lees_edwards_offset=OFFSET)
-    s_ac = asm_rs.Simulation.from_state(across, a, L, lees_edwards_offset=OFFSET)
+    s_in = asm_rs.Simulation.from_state(inside, a, L, lees_edwards_offset=OFFSET, accuracy={"max_step": 1e-4})
+    s_ac = asm_rs.Simulation.from_state(across, a, L, lees_edwards_offset=OFFSET, accuracy={"max_step": 1e-4})
     return s_in, s_ac, a.sum()
 
 
@@ -61,7 +61,9 @@ def pair_force(sim, i=0, k=1):
 def assert_same_pair_state(s_in, s_ac, sigma, theta):
     f_exp = -sigma * np.cos(theta) * np.sin(theta) / 2
     f_in, f_ac = pair_force(s_in), pair_force(s_ac)
-    assert f_in == pytest.approx(f_exp, rel=1e-8)
+    # 1e-8 relative, floored at 1e-8 of the largest pair force σ/4 (see
+    # test_analytic.force_tol).
+    assert f_in == pytest.approx(f_exp, abs=1e-8 * max(f_exp, sigma / 4))
     assert f_ac == pytest.approx(f_in, rel=1e-10)
     np.testing.assert_allclose(s_ac.nonaffine_velocities, s_in.nonaffine_velocities, atol=1e-10)
     np.testing.assert_allclose(image_relative_velocity(s_ac), image_relative_velocity(s_in), atol=1e-9)
@@ -108,8 +110,8 @@ def test_chain_through_top_face_equals_chain_inside():
     a = np.full(3, 0.5)
     inside = np.array([[5.0, 4.0], [5.0, 4.0] + u, [5.0, 4.0] + 2 * u])
     across = dense.wrap_positions(inside + np.array([3.0, 5.5]), L, OFFSET)
-    s_in = asm_rs.Simulation.from_state(inside, a, L, lees_edwards_offset=OFFSET)
-    s_ac = asm_rs.Simulation.from_state(across, a, L, lees_edwards_offset=OFFSET)
+    s_in = asm_rs.Simulation.from_state(inside, a, L, lees_edwards_offset=OFFSET, accuracy={"max_step": 1e-4})
+    s_ac = asm_rs.Simulation.from_state(across, a, L, lees_edwards_offset=OFFSET, accuracy={"max_step": 1e-4})
     for _ in range(3):
         _, fi, fa = dense.aligned_forces(s_in.contacts, s_in.forces, s_ac.contacts, s_ac.forces)
         assert len(fi) == 2 and np.all(fi > 0)
@@ -130,7 +132,7 @@ def test_collision_through_top_face_after_offset_wraps():
     a = np.full(2, 0.5)
     inside = np.array([[5.0, 4.6], [5.0, 4.6] + d0])
     across = dense.wrap_positions(np.array([[6.0, L - 0.3], [6.0, L - 0.3] + d0]), L, OFFSET)
-    sims = [asm_rs.Simulation.from_state(R, a, L, lees_edwards_offset=OFFSET) for R in (inside, across)]
+    sims = [asm_rs.Simulation.from_state(R, a, L, lees_edwards_offset=OFFSET, accuracy={"max_step": 1e-4}) for R in (inside, across)]
     evs = []
     for s in sims:
         s.run(1.6)

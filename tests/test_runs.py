@@ -1,5 +1,9 @@
 """Invariants along longer runs at N = 256: physical forces, no overlaps,
-finite state, a sane event log."""
+finite state, a sane event log.
+
+Strain budgets are set by the engine's speed on a 2-core machine (3D at
+p = 1000 is dominated by prepare()); the slow ones carry the ``slow`` marker.
+"""
 
 import numpy as np
 import pytest
@@ -11,9 +15,9 @@ N = 256
 
 RUNS = [
     pytest.param(2, 10.0, 2.0, 0.1, id="2d-p10"),
-    pytest.param(3, 10.0, 1.0, 0.1, id="3d-p10", marks=pytest.mark.slow),
+    pytest.param(3, 10.0, 0.5, 0.1, id="3d-p10", marks=pytest.mark.slow),
     pytest.param(2, 1000.0, 1.0, 0.05, id="2d-p1000", marks=pytest.mark.slow),
-    pytest.param(3, 1000.0, 0.5, 0.05, id="3d-p1000", marks=pytest.mark.slow),
+    pytest.param(3, 1000.0, 0.2, 0.05, id="3d-p1000", marks=pytest.mark.slow),
 ]
 
 

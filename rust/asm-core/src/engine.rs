@@ -553,9 +553,13 @@ where
                 nm.solve_in_place(&mut u);
                 let mut w = masked(&geo.r);
                 nm.solve_in_place(&mut w);
+                let ptarget = target * D as f64 * volume;
+                if let Some(f) = rigid_loop_forces(nm, geo, mask, &u, &w, ptarget) {
+                    return f;
+                }
                 let ru: f64 = (0..m).filter(|&c| mask[c]).map(|c| geo.r[c] * u[c]).sum();
                 let rw: f64 = (0..m).filter(|&c| mask[c]).map(|c| geo.r[c] * w[c]).sum();
-                let mut kappa = -(target * D as f64 * volume + ru) / rw;
+                let mut kappa = -(ptarget + ru) / rw;
                 if !kappa.is_finite() || kappa < -max_compression_rate {
                     kappa = -max_compression_rate;
                 }
@@ -829,14 +833,15 @@ where
         let l_target = (unit / phi).powf(1.0 / D as f64);
         let start = self.strain;
         while self.bx.length > l_target * (1.0 + 1e-15) {
-            if self.strain - start > max_strain || self.pressure() > 1e9 {
+            let stalled = self.pressure() >= 0.5e7;
+            if self.strain - start > max_strain || stalled {
                 return Err(AsmError::PackingFractionUnreachable {
                     target: phi,
                     reached: self.packing_fraction(),
                 });
             }
             // dt at which Heun's L(dt) = L0 (1 + κ dt + κ² dt²/2) reaches the target
-            let k = self.kappa.min(-1e-300);
+            let k = self.kappa;
             let ratio = l_target / self.bx.length;
             let disc = 1.0 - 2.0 * (1.0 - ratio);
             let dt_hit = if disc > 0.0 {
@@ -1120,6 +1125,48 @@ where
         });
         Ok(true)
     }
+}
+
+/// Constant pressure on a network with one rigid loop through the periodic box: $N$ is
+/// singular and its null vector $y$ has $y^\top r \ne 0$. The loop fixes the dilation rate,
+/// $\kappa = -y^\top\gamma / y^\top r$ (the only one that keeps every contact closed), and
+/// the pressure fixes the force along $y$. `u` and `w` are the solves of $\gamma$ and $r$ with
+/// the pivot-regularised factor, which drops the redundant row $j$: their residuals vanish
+/// except on $j$. Returns `None` when $N$ is regular.
+fn rigid_loop_forces(nm: &mut NMatrix, geo: &Geometry, mask: &[bool], u: &[f64], w: &[f64], ptarget: f64) -> Option<(Vec<f64>, f64)> {
+    let m = u.len();
+    let (mut nu, mut nw) = (vec![0.0; m], vec![0.0; m]);
+    nm.mul(u, &mut nu);
+    nm.mul(w, &mut nw);
+    let eu: Vec<f64> = (0..m).map(|c| if mask[c] { geo.gamma[c] - nu[c] } else { 0.0 }).collect();
+    let ew: Vec<f64> = (0..m).map(|c| if mask[c] { geo.r[c] - nw[c] } else { 0.0 }).collect();
+    let scale = geo.r.iter().chain(&geo.gamma).fold(0.0f64, |a, x| a.max(x.abs()));
+    let (j, ej) = (0..m).map(|c| (c, ew[c].abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    if ej <= 1e-9 * scale {
+        return None;
+    }
+    let kappa = -eu[j] / ew[j];
+    // null vector: y = e_j − N'⁻¹ (N e_j)
+    let mut ejv = vec![0.0; m];
+    ejv[j] = 1.0;
+    let mut col = vec![0.0; m];
+    nm.mul(&ejv, &mut col);
+    for c in 0..m {
+        if !mask[c] {
+            col[c] = 0.0;
+        }
+    }
+    nm.solve_in_place(&mut col);
+    let y: Vec<f64> = (0..m).map(|c| if mask[c] { ejv[c] - col[c] } else { 0.0 }).collect();
+    let x: Vec<f64> = (0..m).map(|c| u[c] + kappa * w[c]).collect();
+    let ry: f64 = (0..m).map(|c| geo.r[c] * y[c]).sum();
+    let rx: f64 = (0..m).map(|c| geo.r[c] * x[c]).sum();
+    let t = (ptarget + rx) / ry;
+    if !(t.is_finite() && kappa.is_finite()) {
+        return None;
+    }
+    let f = (0..m).map(|c| if mask[c] { -x[c] + t * y[c] } else { 0.0 }).collect();
+    Some((f, kappa))
 }
 
 fn subset(geo: &Geometry, idx: &[usize], d: usize) -> Geometry {

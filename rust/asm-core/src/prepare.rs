@@ -34,6 +34,11 @@ pub enum Target {
     PackingFraction(f64),
 }
 
+/// Compression cap at constant pressure once the target is reached: a transiently floppy
+/// network (one that carries no pressure until its next collision) is compressed at most this
+/// fast, so that p = p* holds except in such transients.
+pub const RUN_COMPRESSION_CAP: f64 = 10.0;
+
 /// Parameters of [`prepare`].
 #[derive(Clone, Copy, Debug)]
 pub struct PrepareParams {
@@ -231,10 +236,17 @@ where
                 }
                 sim.run(0.01)?;
             }
+            // dense from here on: the cap only guards against transient floppy states
+            sim.set_ensemble(Ensemble::Pressure {
+                target,
+                max_compression_rate: RUN_COMPRESSION_CAP.max(p.max_compression_rate),
+            })?;
             sim
         }
         Target::PackingFraction(phi) => {
-            let ens = Ensemble::Compress { rate: p.max_compression_rate };
+            // compression at the capped rate; a constant-pressure ensemble at a pressure no
+            // flowing state reaches lets rigid loops through the box dilate instead of jamming
+            let ens = Ensemble::Pressure { target: 1e7, max_compression_rate: p.max_compression_rate };
             let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
             if phi > sim.packing_fraction() {
                 let budget = 20.0 + 10.0 * (phi / phi0).ln() / p.max_compression_rate;

@@ -17,7 +17,7 @@ use faer::{Conj, MatMut, Par, Side, Spec};
 pub const PIVOT_EPSILON: f64 = 1e-14;
 /// Value given to a redundant pivot: large, so that the redundant contact decouples and
 /// carries (almost) no force, which is how a singular $N$ is solved (see `NMatrix::factor`).
-pub const PIVOT_DELTA: f64 = 1e10;
+pub const PIVOT_DELTA: f64 = 1e14;
 
 /// One entry of the lower triangle of $N$: `sign * n[a] . n[b]` (diagonal: `a == b`, value 2).
 #[derive(Clone, Copy, Debug)]
