@@ -605,22 +605,24 @@ where
                 if (0..m).all(|c| !active[c] || z[c] > 0.0) {
                     break (z, kappa);
                 }
-                if added != usize::MAX && z[added] <= 0.0 {
-                    // an approaching pair whose contact cannot carry force: N is singular with
-                    // an inconsistent right-hand side (a rigid loop through the periodic box)
+                // an approaching pair whose new contact gets no force: N is singular (a rigid
+                // loop through the box). The loop must break elsewhere: keep the new contact
+                // and let the first other contact on the way to z open.
+                let keep = if added != usize::MAX && z[added] <= 0.0 { added } else { usize::MAX };
+                if keep != usize::MAX && !(0..m).any(|c| c != keep && active[c] && z[c] <= 0.0) {
                     return Err(AsmError::Numerical {
                         strain: self.strain,
                         what: format!(
                             "contact {:?} closes a rigid loop (singular N with inconsistent strain rate): \
                              the network is jammed against the imposed flow",
-                            cand[added]
+                            cand[keep]
                         ),
                     });
                 }
                 added = usize::MAX;
                 let mut alpha = f64::INFINITY;
                 let mut arg = usize::MAX;
-                for c in (0..m).filter(|&c| active[c] && z[c] <= 0.0) {
+                for c in (0..m).filter(|&c| active[c] && z[c] <= 0.0 && c != keep) {
                     let a = f[c] / (f[c] - z[c]);
                     if a < alpha {
                         alpha = a;
@@ -629,6 +631,9 @@ where
                 }
                 for c in 0..m {
                     if !active[c] {
+                        continue;
+                    }
+                    if c == keep {
                         continue;
                     }
                     f[c] += alpha * (z[c] - f[c]);
@@ -953,19 +958,15 @@ where
             }
             self.stats.rejected_steps += 1;
             tries += 1;
-            if tries > 60 {
+            if tries > 200 {
                 return Err(AsmError::Numerical {
                     strain: self.strain,
-                    what: "event location did not converge in 60 trial steps".into(),
+                    what: "event location did not converge in 200 trial steps".into(),
                 });
             }
-            // safeguarded: stay inside the interval, fall back to bisection when stagnant
-            let t_new = t_est.clamp(0.0, 0.999 * dt);
-            dt = if tries % 8 == 0 || t_new <= dt_floor {
-                0.5 * dt
-            } else {
-                t_new.max(dt_floor)
-            };
+            // safeguarded: shrink by at least 10 % per try, bisect every fourth try
+            let t_new = t_est.clamp(dt_floor, 0.9 * dt);
+            dt = if tries % 4 == 0 { 0.5 * dt } else { t_new }.max(dt_floor);
         };
         // accept; contacts whose force came down to zero open
         let opening: Vec<usize> = (0..self.net.len())
