@@ -544,7 +544,6 @@ where
         let masked = |v: &[f64]| -> Vec<f64> { v.iter().zip(mask).map(|(x, &a)| if a { *x } else { 0.0 }).collect() };
         let kappa = match self.ensemble {
             Ensemble::Volume => 0.0,
-            Ensemble::Compress { rate } => -rate,
             Ensemble::Pressure { target, max_compression_rate } => {
                 if !mask.iter().any(|&a| a) {
                     return (vec![0.0; m], -max_compression_rate);
@@ -827,7 +826,7 @@ where
         let target = self.strain + strain;
         while self.strain < target {
             let remaining = target - self.strain;
-            self.step(remaining, target)?;
+            self.step(remaining)?;
         }
         Ok(())
     }
@@ -856,7 +855,7 @@ where
             };
             let dt_hit = if dt_hit > 0.0 { dt_hit } else { f64::INFINITY };
             let before = self.strain;
-            self.step(dt_hit.min(self.acc.max_step), f64::INFINITY)?;
+            self.step(dt_hit.min(self.acc.max_step))?;
             if self.strain == before {
                 continue;
             }
@@ -890,7 +889,7 @@ where
     }
 
     /// One accepted step of at most `max_dt`, then the events at its end.
-    fn step(&mut self, max_dt: f64, _target: f64) -> Result<()> {
+    fn step(&mut self, max_dt: f64) -> Result<()> {
         if !self.nlist.valid || self.skin_budget() < 0.3 * self.acc.skin * self.mean_diameter {
             self.rebuild_neighbours();
         }
@@ -909,7 +908,6 @@ where
                 max_compression_rate,
                 ..
             } => max_compression_rate,
-            Ensemble::Compress { rate } => rate,
             Ensemble::Volume => 0.0,
         };
         let mut dt = max_dt.min(self.acc.max_step);
@@ -956,6 +954,12 @@ where
             if t_est == f64::INFINITY {
                 break trial;
             }
+            if dt <= dt_floor {
+                // the violation is already there at the smallest step: a discontinuity of the
+                // solve (e.g. a singular N), not a crossing to locate; the events at this
+                // state resolve it (negative forces open, overlapping approaching pairs collide)
+                break trial;
+            }
             self.stats.rejected_steps += 1;
             tries += 1;
             if tries > 200 {
@@ -965,13 +969,13 @@ where
                 });
             }
             // safeguarded: shrink by at least 10 % per try, bisect every fourth try
-            let t_new = t_est.clamp(dt_floor, 0.9 * dt);
+            let t_new = t_est.min(0.9 * dt).max(dt_floor);
             dt = if tries % 4 == 0 { 0.5 * dt } else { t_new }.max(dt_floor);
         };
         // accept; contacts whose force came down to zero open
         let opening: Vec<usize> = (0..self.net.len())
             .filter(|&c| {
-                self.mask[c] && trial.forces[c] <= ftol && (shortened_by[c] || trial.forces[c] < self.fnet[c])
+                self.mask[c] && (trial.forces[c] < 0.0 || (trial.forces[c] <= ftol && (shortened_by[c] || trial.forces[c] < self.fnet[c])))
             })
             .collect();
         self.pos = trial.pos;

@@ -15,11 +15,6 @@ pub enum Ensemble {
         /// Largest compression rate $-\kappa$ per unit strain.
         max_compression_rate: f64,
     },
-    /// Compression at the fixed rate $\kappa = -$`rate` (used to prepare a packing fraction).
-    Compress {
-        /// Compression rate $-\kappa$ per unit strain.
-        rate: f64,
-    },
 }
 
 impl Ensemble {
@@ -36,7 +31,6 @@ impl Ensemble {
                 }
                 positive("max_compression_rate", max_compression_rate)
             }
-            Ensemble::Compress { rate } => positive("max_compression_rate", rate),
         }
     }
 }
