@@ -1010,12 +1010,13 @@ where
 
     /// A free pair at (or within the tolerance of) contact and approaching; when overlapping
     /// by round-off, any approach counts.
-    fn is_colliding(&self, h: f64, hd: f64) -> bool {
-        h < self.acc.event_tol * self.mean_diameter && (hd < -self.velocity_tol() || (h < 0.0 && hd < 0.0))
+    fn is_colliding(&self, h: f64, hd: f64, vtol: f64) -> bool {
+        h < self.acc.event_tol * self.mean_diameter && (hd < -vtol || (h < 0.0 && hd < 0.0))
     }
 
     fn has_collision(&self, free: &[(u32, u32, f64, f64)]) -> bool {
-        free.iter().any(|&(_, _, h, hd)| self.is_colliding(h, hd))
+        let vtol = self.velocity_tol();
+        free.iter().any(|&(_, _, h, hd)| self.is_colliding(h, hd, vtol))
     }
 
     /// Resolves, one at a time, the openings (contacts listed in `opening`, whose force came
@@ -1057,10 +1058,11 @@ where
         let mut grazing: Vec<(u32, u32)> = Vec::new();
         for _ in 0..(10 * self.pos.len() + 100) {
             let free = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
+            let vtol = self.velocity_tol();
             // the most overlapping approaching pair first; ties by index (deterministic)
             let next = free
                 .iter()
-                .filter(|&&(i, k, h, hd)| self.is_colliding(h, hd) && !grazing.contains(&(i, k)))
+                .filter(|&&(i, k, h, hd)| self.is_colliding(h, hd, vtol) && !grazing.contains(&(i, k)))
                 .min_by(|a, b| a.2.total_cmp(&b.2).then((a.0, a.1).cmp(&(b.0, b.1))));
             let Some(&(i, k, _h, v_coll)) = next else {
                 return Ok(());
