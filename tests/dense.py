@@ -148,8 +148,10 @@ def packing_fraction(radii, L, dim):
 def kkt_residuals(N, v, f):
     """Residuals of the LCP KKT conditions for f, with w = N f + v.
 
-    Returns (min f, min w, max |f_c w_c|), all scaled by the natural force
-    and velocity scale |v|_∞ (so they are dimensionless).
+    Returns (min f, min w, max |f_c w_c|), made dimensionless by the velocity
+    scale |v|_∞ and, for the complementarity product, the force scale |f|_∞
+    (forces grow like p while velocities do not, so |v|_∞² is not the scale of
+    f·w: at p = 100 its round-off floor alone is near 1e-9 |v|_∞²).
     """
     f = np.asarray(f, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
@@ -160,7 +162,7 @@ def kkt_residuals(N, v, f):
     return (
         float(np.min(f)) / scale,
         float(np.min(w)) / scale,
-        float(np.max(np.abs(f * w))) / scale**2,
+        float(np.max(np.abs(f * w))) / (scale * max(float(np.max(np.abs(f))), 1e-300)),
     )
 
 
@@ -204,16 +206,21 @@ def lcp_forces(S, vf, tol=1e-9):
 def _polish(S, u, f):
     """Re-solve the least-squares problem on NNLS's active set (QR on S_Aᵀ).
 
-    Keeps the NNLS answer if the re-solve leaves the non-negative orthant.
+    NNLS stops at its own tolerance and can keep a contact whose exact force on
+    the active set is not positive; such contacts leave the set and the solve
+    is repeated. Keeps the NNLS answer if no clean active set is found.
     """
     active = f > 0.0
-    if not np.any(active):
-        return f
-    fa, *_ = np.linalg.lstsq(S[active].T, -u, rcond=None)
-    if np.all(fa > 0.0):
-        g = np.zeros_like(f)
-        g[active] = fa
-        return g
+    for _ in range(10):
+        if not np.any(active):
+            return f
+        fa, *_ = np.linalg.lstsq(S[active].T, -u, rcond=None)
+        if np.all(fa > 0.0):
+            g = np.zeros_like(f)
+            g[active] = fa
+            return g
+        idx = np.flatnonzero(active)
+        active[idx[fa <= 0.0]] = False
     return f
 
 

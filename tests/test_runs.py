@@ -13,18 +13,11 @@ import dense
 
 N = 256
 
-# Known engine limitation (open, hard-cases issue): preparing p = 1000 meets a contact that
-# closes a rigid loop through the periodic box and cannot carry force; the active-set solver
-# stops with NumericalError instead of returning a wrong state. Strict: it must start passing
-# once the singular-N handling lands, and then this mark goes.
-KNOWN_RIGID_LOOP = pytest.mark.xfail(raises=asm_rs.NumericalError, strict=True,
-                                     reason="rigid loop through the periodic box at p=1000")
-
 RUNS = [
     pytest.param(2, 10.0, 2.0, 0.1, id="2d-p10"),
     pytest.param(3, 10.0, 0.5, 0.1, id="3d-p10", marks=pytest.mark.slow),
-    pytest.param(2, 1000.0, 1.0, 0.05, id="2d-p1000", marks=[pytest.mark.slow, KNOWN_RIGID_LOOP]),
-    pytest.param(3, 1000.0, 0.2, 0.05, id="3d-p1000", marks=[pytest.mark.slow, KNOWN_RIGID_LOOP]),
+    pytest.param(2, 1000.0, 1.0, 0.05, id="2d-p1000", marks=pytest.mark.slow),
+    pytest.param(3, 1000.0, 0.2, 0.05, id="3d-p1000", marks=pytest.mark.slow),
 ]
 
 

@@ -72,6 +72,8 @@ pub struct Stats {
     pub numeric: u64,
     /// Pairs of triangular solves with a factor of N.
     pub solves: u64,
+    /// Proximal steps of the force solves (each one or two solves).
+    pub prox_steps: u64,
 }
 
 /// Geometry of a list of pairs at given positions.
@@ -109,6 +111,12 @@ struct NeighbourList<const D: usize> {
 }
 
 const CACHE: usize = 4;
+/// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
+const PROX_SHIFT: f64 = 1e-8;
+/// Relative contact-velocity residual at which the proximal solves stop.
+const PROX_TOL: f64 = 1e-14;
+/// Proximal steps allowed per solve before the forces are declared divergent.
+const MAX_PROX: usize = 200;
 
 /// One ASM system: particles, box, ensemble, current contact network and its exact solution.
 pub struct Simulation<const D: usize> {
@@ -527,7 +535,7 @@ where
         let j = self.nmat(pairs);
         let e = &mut self.cache[j];
         if e.1 != epoch || e.2 != mask {
-            e.0.factor(&geo.normals, D, mask);
+            e.0.factor(&geo.normals, D, mask, PROX_SHIFT);
             e.1 = epoch;
             e.2.clear();
             e.2.extend_from_slice(mask);
@@ -535,59 +543,140 @@ where
         j
     }
 
-    /// Forces and κ on the active contacts of a pattern, with factor `j`:
-    /// $f = -N^{-1}(\gamma + \kappa r)$, zero where masked. κ is the ensemble's: for constant pressure the κ of DESIGN §1 that makes $p = p^*$ on this set,
-    /// capped at −`max_compression_rate`.
-    fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64) -> (Vec<f64>, f64) {
+    /// One proximal step on the active contacts of a pattern, with factor `j` of $N + \rho I$:
+    /// the minimiser $z$ of $\tfrac12 z^\top (N + \rho I) z + z^\top(\gamma + \kappa r - \rho c)$ on the
+    /// active set (zero where masked), for the centre `c` (forces) and `kc` (its κ). At constant
+    /// pressure κ is the one that makes $p = p^*$ on this set (DESIGN §1), capped at
+    /// −`max_compression_rate`. Computed in residual form, $z = c + \delta$, so that round-off
+    /// scales with the residual at the centre and not with $1/\rho$ (a singular $N$).
+    fn prox_step(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, c: &[f64], kc: f64) -> (Vec<f64>, f64) {
         let m = geo.r.len();
         let nm = &mut self.cache[j].0;
-        let masked = |v: &[f64]| -> Vec<f64> { v.iter().zip(mask).map(|(x, &a)| if a { *x } else { 0.0 }).collect() };
-        let kappa = match self.ensemble {
-            Ensemble::Volume => 0.0,
-            Ensemble::Pressure { target, max_compression_rate } => {
-                if !mask.iter().any(|&a| a) {
-                    return (vec![0.0; m], -max_compression_rate);
-                }
-                let mut u = masked(&geo.gamma);
-                nm.solve_in_place(&mut u);
-                let mut w = masked(&geo.r);
-                nm.solve_in_place(&mut w);
-                let ptarget = target * D as f64 * volume;
-                if let Some(f) = rigid_loop_forces(nm, geo, mask, &u, &w, ptarget) {
-                    return f;
-                }
-                let ru: f64 = (0..m).filter(|&c| mask[c]).map(|c| geo.r[c] * u[c]).sum();
-                let rw: f64 = (0..m).filter(|&c| mask[c]).map(|c| geo.r[c] * w[c]).sum();
-                let mut kappa = -(ptarget + ru) / rw;
-                if !kappa.is_finite() || kappa < -max_compression_rate {
-                    kappa = -max_compression_rate;
-                }
-                let f = (0..m).map(|c| if mask[c] { -(u[c] + kappa * w[c]) } else { 0.0 }).collect();
-                return (f, kappa);
-            }
+        let pressure = match self.ensemble {
+            Ensemble::Volume => None,
+            Ensemble::Pressure { target, max_compression_rate } => Some((target, max_compression_rate)),
         };
-        let mut f: Vec<f64> = (0..m).map(|c| if mask[c] { -(geo.gamma[c] + kappa * geo.r[c]) } else { 0.0 }).collect();
-        nm.solve_in_place(&mut f);
-        for c in 0..m {
-            if !mask[c] {
-                f[c] = 0.0;
-            }
+        if !mask.iter().any(|&a| a) {
+            return (vec![0.0; m], pressure.map_or(0.0, |(_, kmax)| -kmax));
         }
-        (f, kappa)
+        let kc = if pressure.is_some() { kc } else { 0.0 };
+        let cm: Vec<f64> = (0..m).map(|x| if mask[x] { c[x] } else { 0.0 }).collect();
+        let mut nc = vec![0.0; m];
+        nm.mul(&cm, &mut nc);
+        let mut u: Vec<f64> = (0..m)
+            .map(|x| if mask[x] { -geo.gamma[x] - kc * geo.r[x] - nc[x] } else { 0.0 })
+            .collect();
+        nm.solve_in_place(&mut u);
+        let Some((target, kmax)) = pressure else {
+            let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] } else { 0.0 }).collect();
+            return (z, 0.0);
+        };
+        let mut w: Vec<f64> = (0..m).map(|x| if mask[x] { geo.r[x] } else { 0.0 }).collect();
+        nm.solve_in_place(&mut w);
+        let dot = |a: &[f64]| -> f64 { (0..m).filter(|&x| mask[x]).map(|x| geo.r[x] * a[x]).sum() };
+        let mut dk = (dot(&cm) + dot(&u) - target * D as f64 * volume) / dot(&w);
+        let mut kappa = kc + dk;
+        if !kappa.is_finite() || kappa < -kmax {
+            kappa = -kmax;
+            dk = kappa - kc;
+        }
+        let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] - dk * w[x] } else { 0.0 }).collect();
+        (z, kappa)
     }
 
-    /// Lawson–Hanson active-set solution of the LCP over the candidates `cand`, warm-started
-    /// from the feasible forces `f` (≥ 0) on the candidates marked `active`. At constant
-    /// pressure κ is part of each solve on the active set (the QP with ⟨r|f⟩ = p*DΩ).
-    /// Every iteration reuses the symbolic factor of `cand`. On return `f` and `active` hold
-    /// the solution; returns κ.
+    /// Whether a proximal step from `c` to `z` (κ `kappa`) has converged: its contact-velocity
+    /// residual $|N z + \gamma + \kappa r| = \rho |c - z|$ on the active set is at round-off
+    /// relative to the terms of that sum.
+    fn prox_converged(geo: &Geometry, mask: &[bool], c: &[f64], z: &[f64], kappa: f64) -> bool {
+        let (mut res, mut scale) = (0.0f64, 0.0f64);
+        for x in (0..z.len()).filter(|&x| mask[x]) {
+            res = res.max(PROX_SHIFT * (c[x] - z[x]).abs());
+            scale = scale.max(geo.gamma[x].abs() + (kappa * geo.r[x]).abs() + 4.0 * z[x].abs());
+        }
+        res <= PROX_TOL * scale
+    }
+
+    /// Exact forces and κ on a fixed active set, $N f = -(\gamma + \kappa r)$: proximal steps from
+    /// the forces `start` (κ `k0`) until the contact velocities vanish to the velocity
+    /// tolerance. Where $N$ is singular the forces along its null space keep their start values.
+    fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64) -> Result<(Vec<f64>, f64)> {
+        let (mut c, mut kc) = (start.to_vec(), k0);
+        for _ in 0..MAX_PROX {
+            let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc);
+            self.stats.prox_steps += 1;
+            if Self::prox_converged(geo, mask, &c, &z, k) {
+                return Ok((z, k));
+            }
+            (c, kc) = (z, k);
+        }
+        Err(self.not_converged())
+    }
+
+    fn not_converged(&self) -> AsmError {
+        AsmError::Numerical {
+            strain: self.strain,
+            what: format!(
+                "contact forces did not converge in {MAX_PROX} proximal steps (a network jammed \
+                 against the imposed flow: no finite forces keep every contact closed)"
+            ),
+        }
+    }
+
+    /// $N^{-1} b$ with factor `j` of $N + \rho I$ (all contacts active), by iterative refinement
+    /// until the residual stops decreasing. Along a null direction of $N$ (the new contact
+    /// closes a state of self-stress) the response is large, of order $1/\rho$, not infinite.
+    fn solve_refined(&mut self, j: usize, b: &[f64]) -> Vec<f64> {
+        let nm = &mut self.cache[j].0;
+        let m = b.len();
+        let mut x = b.to_vec();
+        nm.solve_in_place(&mut x);
+        let mut r = vec![0.0; m];
+        let mut last = f64::INFINITY;
+        for _ in 0..MAX_PROX {
+            nm.mul(&x, &mut r);
+            r.iter_mut().zip(b).for_each(|(r, b)| *r = b - *r);
+            let res = r.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+            if res <= 1e-15 || res > 0.5 * last {
+                break;
+            }
+            last = res;
+            nm.solve_in_place(&mut r);
+            x.iter_mut().zip(&r).for_each(|(x, d)| *x += d);
+        }
+        x
+    }
+
+    /// Solution of the LCP over the candidates `cand` by proximal point iterations, each a
+    /// strictly convex QP ($N + \rho I$) solved by Lawson–Hanson, so that a singular $N$ (rigid
+    /// loops, states of self-stress) needs no special case. Warm-started from the feasible
+    /// forces `f` (≥ 0) on the candidates marked `active`; on return they hold the solution.
+    /// Returns κ.
     fn lawson_hanson(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool]) -> Result<f64> {
+        let mut centre = f.to_vec();
+        let mut kc = self.kappa;
+        for _ in 0..MAX_PROX {
+            let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc)?;
+            if Self::prox_converged(geo, active, &centre, f, kappa) {
+                return Ok(kappa);
+            }
+            centre.copy_from_slice(f);
+            kc = kappa;
+        }
+        Err(self.not_converged())
+    }
+
+    /// Lawson–Hanson on one proximal subproblem (centre `c`, κ `kc`); every iteration reuses
+    /// the symbolic factor of `cand`.
+    fn lawson_hanson_prox(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool], c: &[f64], kc: f64) -> Result<f64> {
         let volume = self.volume();
         let epoch = self.epoch;
         let m = cand.len();
         let max_iter = 10 * m + 100;
         let mut iter = 0;
         let wtol = self.velocity_tol();
+        // a candidate whose addition gives it no force (a gradient at round-off level) is not
+        // tried again in this subproblem
+        let mut refused = vec![false; m];
         let mut added = usize::MAX;
         loop {
             // inner loop: the unconstrained solve on the active set, ratio test toward it
@@ -600,59 +689,46 @@ where
                     });
                 }
                 let j = self.factor(cand, active, geo, epoch);
-                let (z, kappa) = self.forces_on(j, geo, active, volume);
-                if (0..m).all(|c| !active[c] || z[c] > 0.0) {
+                let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc);
+                self.stats.prox_steps += 1;
+                if (0..m).all(|x| !active[x] || z[x] > 0.0) {
                     break (z, kappa);
                 }
-                // an approaching pair whose new contact gets no force: N is singular (a rigid
-                // loop through the box). The loop must break elsewhere: keep the new contact
-                // and let the first other contact on the way to z open.
-                let keep = if added != usize::MAX && z[added] <= 0.0 { added } else { usize::MAX };
-                if keep != usize::MAX && !(0..m).any(|c| c != keep && active[c] && z[c] <= 0.0) {
-                    return Err(AsmError::Numerical {
-                        strain: self.strain,
-                        what: format!(
-                            "contact {:?} closes a rigid loop (singular N with inconsistent strain rate): \
-                             the network is jammed against the imposed flow",
-                            cand[keep]
-                        ),
-                    });
+                if added != usize::MAX && z[added] <= 0.0 {
+                    refused[added] = true;
                 }
                 added = usize::MAX;
                 let mut alpha = f64::INFINITY;
                 let mut arg = usize::MAX;
-                for c in (0..m).filter(|&c| active[c] && z[c] <= 0.0 && c != keep) {
-                    let a = f[c] / (f[c] - z[c]);
+                for x in (0..m).filter(|&x| active[x] && z[x] <= 0.0) {
+                    let a = f[x] / (f[x] - z[x]);
                     if a < alpha {
                         alpha = a;
-                        arg = c;
+                        arg = x;
                     }
                 }
-                for c in 0..m {
-                    if !active[c] {
+                for x in 0..m {
+                    if !active[x] {
                         continue;
                     }
-                    if c == keep {
-                        continue;
-                    }
-                    f[c] += alpha * (z[c] - f[c]);
-                    if c == arg || f[c] <= 0.0 {
-                        f[c] = 0.0;
-                        active[c] = false;
+                    f[x] += alpha * (z[x] - f[x]);
+                    if x == arg || f[x] <= 0.0 {
+                        f[x] = 0.0;
+                        active[x] = false;
                     }
                 }
             };
             f.copy_from_slice(&z);
             self.stats.lcp_iterations += 1;
-            // outer loop: add the inactive candidate that approaches fastest
+            // outer loop: add the inactive candidate whose subproblem gradient is most negative
             let vna = self.vna_of(cand, &geo.normals, f);
             let mut worst = (-wtol, usize::MAX);
-            for c in (0..m).filter(|&c| !active[c]) {
-                let (i, k) = cand[c];
+            for x in (0..m).filter(|&x| !active[x] && !refused[x]) {
+                let (i, k) = cand[x];
                 let d = Self::separation(&self.pos, self.bx, i, k);
-                let w = self.radial_velocity(&d, &vna, kappa, i, k);
+                let w = self.radial_velocity(&d, &vna, kappa, i, k) - PROX_SHIFT * c[x];
                 if w < worst.0 {
-                    worst = (w, c);
+                    worst = (w, x);
                 }
             }
             if worst.1 == usize::MAX {
@@ -702,7 +778,7 @@ where
         self.epoch += 1;
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume());
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa)?;
         self.ngeo = geo;
         self.fnet = f;
         self.kappa = kappa;
@@ -765,7 +841,7 @@ where
         self.epoch += 1;
         let geo_s = self.geometry(&pos_s, bx_s, &net);
         let j = self.factor(&net, &mask, &geo_s, self.epoch);
-        let (f_s, k_s) = self.forces_on(j, &geo_s, &mask, bx_s.length.powi(D as i32));
+        let (f_s, k_s) = self.forces_on(j, &geo_s, &mask, bx_s.length.powi(D as i32), &self.fnet.clone(), k0)?;
         let vna_s = self.vna_of(&net, &geo_s.normals, &f_s);
         let mut pos1 = Vec::with_capacity(self.pos.len());
         let mut du = Vec::with_capacity(self.pos.len());
@@ -780,7 +856,7 @@ where
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &net);
         let j = self.factor(&net, &mask, &geo1, self.epoch);
-        let (f1, k1) = self.forces_on(j, &geo1, &mask, bx1.length.powi(D as i32));
+        let (f1, k1) = self.forces_on(j, &geo1, &mask, bx1.length.powi(D as i32), &f_s, k_s)?;
         let vna1 = self.vna_of(&net, &geo1.normals, &f1);
         Ok(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du })
     }
@@ -1095,9 +1171,9 @@ where
         let geo = self.geometry(&self.pos, self.bx, &cand);
         let all = vec![true; cand.len()];
         let j = self.factor(&cand, &all, &geo, self.epoch);
-        let mut x = vec![0.0; cand.len()];
-        x[at] = 1.0;
-        self.cache[j].0.solve_in_place(&mut x);
+        let mut e = vec![0.0; cand.len()];
+        e[at] = 1.0;
+        let x = self.solve_refined(j, &e);
         let omega_v = x[at];
         let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
         let f_coll = df[at];
@@ -1132,48 +1208,6 @@ where
         });
         Ok(true)
     }
-}
-
-/// Constant pressure on a network with one rigid loop through the periodic box: $N$ is
-/// singular and its null vector $y$ has $y^\top r \ne 0$. The loop fixes the dilation rate,
-/// $\kappa = -y^\top\gamma / y^\top r$ (the only one that keeps every contact closed), and
-/// the pressure fixes the force along $y$. `u` and `w` are the solves of $\gamma$ and $r$ with
-/// the pivot-regularised factor, which drops the redundant row $j$: their residuals vanish
-/// except on $j$. Returns `None` when $N$ is regular.
-fn rigid_loop_forces(nm: &mut NMatrix, geo: &Geometry, mask: &[bool], u: &[f64], w: &[f64], ptarget: f64) -> Option<(Vec<f64>, f64)> {
-    let m = u.len();
-    let (mut nu, mut nw) = (vec![0.0; m], vec![0.0; m]);
-    nm.mul(u, &mut nu);
-    nm.mul(w, &mut nw);
-    let eu: Vec<f64> = (0..m).map(|c| if mask[c] { geo.gamma[c] - nu[c] } else { 0.0 }).collect();
-    let ew: Vec<f64> = (0..m).map(|c| if mask[c] { geo.r[c] - nw[c] } else { 0.0 }).collect();
-    let scale = geo.r.iter().chain(&geo.gamma).fold(0.0f64, |a, x| a.max(x.abs()));
-    let (j, ej) = (0..m).map(|c| (c, ew[c].abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
-    if ej <= 1e-9 * scale {
-        return None;
-    }
-    let kappa = -eu[j] / ew[j];
-    // null vector: y = e_j − N'⁻¹ (N e_j)
-    let mut ejv = vec![0.0; m];
-    ejv[j] = 1.0;
-    let mut col = vec![0.0; m];
-    nm.mul(&ejv, &mut col);
-    for c in 0..m {
-        if !mask[c] {
-            col[c] = 0.0;
-        }
-    }
-    nm.solve_in_place(&mut col);
-    let y: Vec<f64> = (0..m).map(|c| if mask[c] { ejv[c] - col[c] } else { 0.0 }).collect();
-    let x: Vec<f64> = (0..m).map(|c| u[c] + kappa * w[c]).collect();
-    let ry: f64 = (0..m).map(|c| geo.r[c] * y[c]).sum();
-    let rx: f64 = (0..m).map(|c| geo.r[c] * x[c]).sum();
-    let t = (ptarget + rx) / ry;
-    if !(t.is_finite() && kappa.is_finite()) {
-        return None;
-    }
-    let f = (0..m).map(|c| if mask[c] { -x[c] + t * y[c] } else { 0.0 }).collect();
-    Some((f, kappa))
 }
 
 fn subset(geo: &Geometry, idx: &[usize], d: usize) -> Geometry {

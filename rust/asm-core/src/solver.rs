@@ -39,6 +39,8 @@ pub struct NMatrix {
     l_values: Vec<f64>,
     buffer: MemBuffer,
     factored: bool,
+    shift: f64,
+    active: Vec<bool>,
     /// Symbolic analyses done since creation (a counter for benchmarks and tests).
     pub n_symbolic: u64,
     /// Numeric factorisations done since creation.
@@ -96,6 +98,8 @@ impl NMatrix {
             l_values: Vec::new(),
             buffer: MemBuffer::new(StackReq::empty()),
             factored: false,
+            shift: 0.0,
+            active: Vec::new(),
             n_symbolic: 0,
             n_numeric: 0,
             n_solves: 0,
@@ -153,8 +157,15 @@ impl NMatrix {
     /// round-off. These are replaced by [`PIVOT_DELTA`], which drops the redundant constraint:
     /// the solution is then one valid force set among many (forces on redundant contacts ≈ 0)
     /// and the velocities, which are unique, are exact.
-    pub fn factor(&mut self, normals: &[f64], d: usize, mask: &[bool]) {
+    ///
+    /// `shift` is added to the diagonal of the active contacts: the factor is of $N + \rho I$,
+    /// which is positive definite even where $N$ is singular (see the proximal solves of the
+    /// engine). [`NMatrix::mul`] multiplies by the unshifted $N$.
+    pub fn factor(&mut self, normals: &[f64], d: usize, mask: &[bool], shift: f64) {
         self.factored = false;
+        self.shift = shift;
+        self.active.clear();
+        self.active.extend_from_slice(mask);
         let m = self.pairs.len();
         if m == 0 {
             self.factored = true;
@@ -167,7 +178,7 @@ impl NMatrix {
             }
             let (a, b) = (f.a as usize * d, f.b as usize * d);
             let dot: f64 = (0..d).map(|x| normals[a + x] * normals[b + x]).sum();
-            *v = if f.a == f.b { 2.0 * dot } else { f.sign * dot };
+            *v = if f.a == f.b { 2.0 * dot + shift } else { f.sign * dot };
         }
         let sym = self.symbolic.as_ref().expect("symbolic factor");
         let a = SparseColMatRef::new(
@@ -209,13 +220,13 @@ impl NMatrix {
         self.n_solves += 1;
     }
 
-    /// $y = N x$ with the current values (for residual checks).
+    /// $y = N x$ with the current values, without the shift (masked contacts: $y_c = x_c$).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
         y.iter_mut().for_each(|v| *v = 0.0);
         for (j, w) in self.col_ptr.windows(2).enumerate() {
             for e in w[0]..w[1] {
                 let i = self.row_idx[e];
-                let v = self.values[e];
+                let v = if i == j && self.active[i] { self.values[e] - self.shift } else { self.values[e] };
                 y[i] += v * x[j];
                 if i != j {
                     y[j] += v * x[i];
@@ -257,7 +268,7 @@ mod tests {
             normals.extend([t.cos(), t.sin()]);
         }
         let mut n = NMatrix::new(&pairs, 5);
-        n.factor(&normals, 2, &vec![true; pairs.len()]);
+        n.factor(&normals, 2, &vec![true; pairs.len()], 0.0);
         let dense = dense_n(&pairs, &normals, 2, 5);
         let b: Vec<f64> = (0..pairs.len()).map(|c| 1.0 + c as f64).collect();
         let mut x = b.clone();
@@ -284,7 +295,7 @@ mod tests {
         let pairs = vec![(0, 1), (1, 2), (0, 2)];
         let normals = vec![1.0, 0.0, 1.0, 0.0, 1.0, 0.0];
         let mut n = NMatrix::new(&pairs, 3);
-        n.factor(&normals, 2, &vec![true; pairs.len()]);
+        n.factor(&normals, 2, &vec![true; pairs.len()], 0.0);
         // right-hand side in the range of N: b = N x0
         let x0 = [1.0, 2.0, 0.5];
         let mut b = vec![0.0; 3];

@@ -417,6 +417,7 @@ impl PySimulation {
         d.set_item("symbolic_factorizations", s.symbolic)?;
         d.set_item("numeric_factorizations", s.numeric)?;
         d.set_item("solves", s.solves)?;
+        d.set_item("prox_steps", s.prox_steps)?;
         Ok(d)
     }
 }
