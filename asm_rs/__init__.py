@@ -9,6 +9,8 @@ from __future__ import annotations
 from . import errors
 from ._asm_rs import __version__
 from ._simulation import Accuracy, Simulation
+from .runner import info, read_table, run_scene
+from .scene import Scene
 from .errors import AsmError, InputError, NumericalError, OverlapError, UnreachableError
 
 __all__ = [
@@ -18,7 +20,11 @@ __all__ = [
     "InputError",
     "NumericalError",
     "OverlapError",
+    "Scene",
     "Simulation",
     "UnreachableError",
     "errors",
+    "info",
+    "read_table",
+    "run_scene",
 ]

@@ -32,6 +32,7 @@ class Accuracy(TypedDict, total=False):
 
 EVENT_SCHEMA = pa.schema(
     [
+        ("id", pa.int64()),
         ("kind", pa.string()),
         ("strain", pa.float64()),
         ("i", pa.int64()),
@@ -280,6 +281,7 @@ class Simulation:
         coll = c["is_collision"]
         mask = ~coll
         cols: dict[str, pa.Array] = {
+            "id": pa.array(c["id"]),
             "kind": pa.array(np.where(coll, "collision", "opening").tolist(), pa.string()),
             "strain": pa.array(c["strain"]),
             "i": pa.array(c["i"]),
@@ -290,9 +292,58 @@ class Simulation:
         cols["f_open"] = pa.array([v if is_c else None for v, is_c in zip(c["f_open"], coll)], pa.list_(pa.float64()))
         return pa.Table.from_pydict(cols, schema=EVENT_SCHEMA)
 
+    def take_events(self) -> dict[str, object]:
+        """Removes the events logged so far from the simulation and returns their raw columns
+        (NumPy arrays, NaN where a value was not computed), for writers that stream them out;
+        ids go on counting."""
+        return dict(self._sim.event_columns(take=True))
+
+    @property
+    def n_events(self) -> int:
+        """Events logged since the simulation started (taken or not)."""
+        return self._sim.n_events
+
+    def set_observe(self, *, response_every: int = 1, pre_state_every: int = 0, fields_every: int = 0) -> Simulation:
+        """What to compute at collisions from now on, each at every k-th collision (0: never):
+        the linear response (``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma``; NaN when
+        not computed), the state just before the collision, and the response fields Δf, ΔV
+        with the configuration. Unrequested ones cost nothing. Returns ``self``."""
+        for name, v in (("response_every", response_every), ("pre_state_every", pre_state_every),
+                        ("fields_every", fields_every)):
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+                raise InputError(f"invalid {name} = {v!r}: allowed is an integer >= 0 (0: never)")
+        self._sim.set_observe(int(response_every), int(pre_state_every), int(fields_every))
+        return self
+
+    def run_to(self, strain: float) -> Simulation:
+        """Advances until the accumulated strain reaches ``strain``. Returns ``self``."""
+        self._sim.run_to(_finite_number(strain, "strain"))
+        return self
+
+    def rattlers(self) -> npt.NDArray[np.bool_]:
+        """(N,) rattler flags: particles with fewer than D + 1 contacts, removed recursively."""
+        return self._sim.rattlers()
+
+    def canonicalize(self) -> Simulation:
+        """Re-solves the forces on the current network and empties the engine's caches, so
+        that the rest of the trajectory depends on the physical state alone. Checkpoints are
+        taken right after it; a run restored from one continues bit for bit."""
+        self._sim.canonicalize()
+        return self
+
+    def save_state(self) -> dict[str, object]:
+        """The engine state a checkpoint needs (arrays and numbers, exact float64)."""
+        return dict(self._sim.save())
+
+    @classmethod
+    def restore(cls, state: dict[str, object]) -> Simulation:
+        """The simulation saved by :meth:`save_state` (after :meth:`canonicalize`)."""
+        return cls(_asm_rs._Simulation.restore(dict(state)))
+
     def stats(self) -> dict[str, int]:
         """Work counters: collisions, openings, steps, rejected steps, LCP iterations,
-        neighbour-list rebuilds, symbolic and numeric factorisations of N, and solves."""
+        neighbour-list rebuilds, symbolic and numeric factorisations of N, solves, proximal
+        steps, and the per-collision observables computed (responses, pre_states, fields)."""
         return dict(self._sim.stats())
 
     def __repr__(self) -> str:

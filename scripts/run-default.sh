@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Installs asm_rs into .venv/ and runs the default scene (2D, N = 256, p = 100).
+# Installs asm_rs into .venv/ and runs the default scene (2D, N = 256, p = 100) into
+# runs/default (a fresh run each time; extra arguments go to `asm-rs run`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e .
-.venv/bin/python examples/shear_default.py "$@"
+rm -rf runs/default
+.venv/bin/asm-rs run examples/scenes/default_2d.toml --out runs/default "$@"

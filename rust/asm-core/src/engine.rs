@@ -11,6 +11,7 @@ use nalgebra::SVector;
 
 use crate::broadphase::{min_image, BroadPhase, Dim, LeBox};
 use crate::error::{AsmError, Result};
+use crate::observe::{rattlers, Fields, Observe, PreState};
 use crate::params::{Accuracy, Ensemble};
 use crate::solver::NMatrix;
 
@@ -29,6 +30,8 @@ pub enum EventKind {
 /// One event, with the linear-response observables of DESIGN §2 for collisions.
 #[derive(Clone, Debug)]
 pub struct Event {
+    /// Number of the event in the simulation's log, from 0 (kept across checkpoints).
+    pub id: u64,
     /// Collision or opening.
     pub kind: EventKind,
     /// Strain at the event.
@@ -39,7 +42,9 @@ pub struct Event {
     pub k: u32,
     /// Relative radial velocity just before contact (negative: approaching). NaN for openings.
     pub v_coll: f64,
-    /// Force of the new contact in the linear response, $-\Omega_v v_{coll}$. NaN for openings.
+    /// Force of the new contact in the linear response, $-\Omega_v v_{coll}$. NaN for openings
+    /// and for collisions whose response was not asked for ([`Observe::response_every`]); so
+    /// are the next three.
     pub f_coll: f64,
     /// $\Omega_v = \langle\alpha|N_a^{-1}|\alpha\rangle$. NaN for openings.
     pub omega_v: f64,
@@ -49,6 +54,10 @@ pub struct Event {
     pub delta_sigma: f64,
     /// Contacts opened by this collision: (i, k, force just before the collision).
     pub opened: Vec<(u32, u32, f64)>,
+    /// The state just before the collision, if asked for.
+    pub pre: Option<PreState>,
+    /// The response fields, if asked for.
+    pub fields: Option<Box<Fields>>,
 }
 
 /// Work counters, for tests (what was computed) and benchmarks.
@@ -74,6 +83,12 @@ pub struct Stats {
     pub solves: u64,
     /// Proximal steps of the force solves (each one or two solves).
     pub prox_steps: u64,
+    /// Linear responses computed at collisions.
+    pub responses: u64,
+    /// Pre-collision states computed.
+    pub pre_states: u64,
+    /// Response fields computed.
+    pub fields: u64,
 }
 
 /// Geometry of a list of pairs at given positions.
@@ -145,7 +160,48 @@ pub struct Simulation<const D: usize> {
     epoch: u64,
     nlist: NeighbourList<D>,
     events: Vec<Event>,
+    /// Events and collisions logged since construction or [`Simulation::reset_log`].
+    n_events: u64,
+    n_collisions: u64,
+    observe: Observe,
     stats: Stats,
+}
+
+/// Everything that determines the rest of a trajectory, for checkpoints: a simulation rebuilt
+/// from it with [`Simulation::restore`] continues bit for bit like the one it was saved from
+/// after [`Simulation::canonicalize`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct SavedState {
+    /// Positions, flat (D per particle).
+    pub positions: Vec<f64>,
+    /// Radii.
+    pub radii: Vec<f64>,
+    /// Box side.
+    pub box_length: f64,
+    /// Lees–Edwards offset.
+    pub offset: f64,
+    /// Accumulated strain.
+    pub strain: f64,
+    /// Ensemble.
+    pub ensemble: Ensemble,
+    /// Accuracy knobs.
+    pub accuracy: Accuracy,
+    /// Observables.
+    pub observe: Observe,
+    /// Pattern of N (pairs), with its active mask and forces.
+    pub net: Vec<(u32, u32)>,
+    /// Active flags over `net`.
+    pub mask: Vec<bool>,
+    /// Forces over `net`.
+    pub forces: Vec<f64>,
+    /// Dilation rate.
+    pub kappa: f64,
+    /// Events logged so far.
+    pub n_events: u64,
+    /// Collisions logged so far.
+    pub n_collisions: u64,
+    /// Work counters so far.
+    pub stats: Stats,
 }
 
 impl<const D: usize> Simulation<D>
@@ -155,6 +211,41 @@ where
     /// A simulation of an explicit configuration. Touching pairs (|gap| below 1e-9 mean
     /// diameters) form the initial contact candidates; overlaps beyond that are an error.
     pub fn from_state(
+        positions: Vec<[f64; D]>,
+        radii: Vec<f64>,
+        box_length: f64,
+        lees_edwards_offset: f64,
+        ensemble: Ensemble,
+        accuracy: Accuracy,
+    ) -> Result<Self> {
+        let mut sim = Self::from_state_unsolved(positions, radii, box_length, lees_edwards_offset, ensemble, accuracy)?;
+        sim.rebuild_neighbours();
+        // initial contacts: every touching pair is a candidate of the LCP
+        let tol = 1e-9 * sim.mean_diameter;
+        let pairs = sim.nlist.pairs.clone();
+        let geo = sim.geometry(&sim.pos, sim.bx, &pairs);
+        let mut cand = Vec::new();
+        for (j, &h) in geo.gap.iter().enumerate() {
+            if h < -tol {
+                let (i, k) = pairs[j];
+                return Err(AsmError::Overlap {
+                    i: i as usize,
+                    k: k as usize,
+                    gap: h / sim.mean_diameter,
+                });
+            }
+            if h <= tol {
+                cand.push(pairs[j]);
+            }
+        }
+        let (f0, a0) = (vec![0.0; cand.len()], vec![true; cand.len()]);
+        sim.solve_lcp(cand, f0, a0)?;
+        sim.settle()?;
+        Ok(sim)
+    }
+
+    /// The validated configuration with no contacts and nothing solved.
+    fn from_state_unsolved(
         positions: Vec<[f64; D]>,
         radii: Vec<f64>,
         box_length: f64,
@@ -256,31 +347,12 @@ where
                 valid: false,
             },
             events: Vec::new(),
+            n_events: 0,
+            n_collisions: 0,
+            observe: Observe::default(),
             stats: Stats::default(),
         };
         sim.wrap_all();
-        sim.rebuild_neighbours();
-        // initial contacts: every touching pair is a candidate of the LCP
-        let tol = 1e-9 * mean_diameter;
-        let pairs = sim.nlist.pairs.clone();
-        let geo = sim.geometry(&sim.pos, sim.bx, &pairs);
-        let mut cand = Vec::new();
-        for (j, &h) in geo.gap.iter().enumerate() {
-            if h < -tol {
-                let (i, k) = pairs[j];
-                return Err(AsmError::Overlap {
-                    i: i as usize,
-                    k: k as usize,
-                    gap: h / mean_diameter,
-                });
-            }
-            if h <= tol {
-                cand.push(pairs[j]);
-            }
-        }
-        let (f0, a0) = (vec![0.0; cand.len()], vec![true; cand.len()]);
-        sim.solve_lcp(cand, f0, a0)?;
-        sim.settle()?;
         Ok(sim)
     }
 
@@ -385,9 +457,127 @@ where
             .sum::<f64>()
             / self.volume()
     }
-    /// Events so far.
+    /// Events logged and not yet taken.
     pub fn events(&self) -> &[Event] {
         &self.events
+    }
+    /// Takes the events logged so far out of the simulation (their ids go on counting).
+    pub fn take_events(&mut self) -> Vec<Event> {
+        std::mem::take(&mut self.events)
+    }
+    /// Number of events logged since construction, taken or not.
+    pub fn n_events(&self) -> u64 {
+        self.n_events
+    }
+    /// What is measured at collisions.
+    pub fn observe(&self) -> Observe {
+        self.observe
+    }
+    /// Sets what is measured at collisions from now on.
+    pub fn set_observe(&mut self, observe: Observe) {
+        self.observe = observe;
+    }
+    /// Rattler flags of the particles for the current contacts (DESIGN §6).
+    pub fn rattlers(&self) -> Vec<bool> {
+        rattlers(self.pos.len(), &self.contacts, D)
+    }
+    /// The state just before the next event, as logged with collisions.
+    pub fn pre_state(&self) -> PreState {
+        let rat = self.rattlers();
+        let n_r = rat.iter().filter(|&&r| r).count();
+        let mut nc_rf = 0usize;
+        let mut f_min = f64::NAN;
+        for (c, &(i, k)) in self.contacts.iter().enumerate() {
+            if !rat[i as usize] && !rat[k as usize] {
+                nc_rf += 1;
+                f_min = if f_min.is_nan() { self.forces[c] } else { f_min.min(self.forces[c]) };
+            }
+        }
+        let n = self.pos.len();
+        let n_rf = n - n_r;
+        PreState {
+            pressure: self.pressure(),
+            shear_stress: self.shear_stress(),
+            n_contacts: self.contacts.len() as u64,
+            z: 2.0 * self.contacts.len() as f64 / n as f64,
+            z_rattler_free: if n_rf > 0 { 2.0 * nc_rf as f64 / n_rf as f64 } else { 0.0 },
+            n_rattlers: n_r as u64,
+            f_min,
+            rms_vna: (self.vna.iter().map(|v| v.norm_squared()).sum::<f64>() / n as f64).sqrt(),
+        }
+    }
+    /// The state a checkpoint needs (see [`SavedState`]).
+    pub fn save(&self) -> SavedState {
+        SavedState {
+            positions: self.pos.iter().flat_map(|p| p.iter().cloned().collect::<Vec<_>>()).collect(),
+            radii: self.radii.clone(),
+            box_length: self.bx.length,
+            offset: self.bx.offset,
+            strain: self.strain,
+            ensemble: self.ensemble,
+            accuracy: self.acc,
+            observe: self.observe,
+            net: self.net.clone(),
+            mask: self.mask.clone(),
+            forces: self.fnet.clone(),
+            kappa: self.kappa,
+            n_events: self.n_events,
+            n_collisions: self.n_collisions,
+            stats: self.stats(),
+        }
+    }
+    /// Rebuilds a simulation from a [`SavedState`] without solving anything: it is in the state
+    /// of the saved one right after its [`Simulation::canonicalize`].
+    pub fn restore(s: SavedState) -> Result<Self> {
+        let n = s.radii.len();
+        if s.positions.len() != n * D {
+            return Err(AsmError::invalid("positions", format!("length {}", s.positions.len()), &format!("length {} (N × D)", n * D)));
+        }
+        let m = s.net.len();
+        if s.mask.len() != m || s.forces.len() != m {
+            return Err(AsmError::invalid("mask/forces", format!("lengths {}/{}", s.mask.len(), s.forces.len()), &format!("length {m}, one per pair of net")));
+        }
+        if s.net.iter().any(|&(i, k)| i >= k || k as usize >= n) || s.net.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(AsmError::invalid("net", "unsorted pairs or indices out of range", "sorted pairs (i, k), i < k < N"));
+        }
+        let pos: Vec<[f64; D]> = s.positions.chunks_exact(D).map(|c| c.try_into().unwrap()).collect();
+        // a contact-free construction, then the saved network and forces put back as they were
+        let mut sim = Self::from_state_unsolved(pos, s.radii, s.box_length, s.offset, s.ensemble, s.accuracy)?;
+        sim.strain = s.strain;
+        sim.observe = s.observe;
+        sim.ngeo = sim.geometry(&sim.pos, sim.bx, &s.net);
+        sim.net = s.net;
+        sim.mask = s.mask;
+        sim.fnet = s.forces;
+        sim.kappa = s.kappa;
+        sim.n_events = s.n_events;
+        sim.n_collisions = s.n_collisions;
+        sim.stats = s.stats;
+        sim.evicted = Stats { symbolic: s.stats.symbolic, numeric: s.stats.numeric, solves: s.stats.solves, ..Stats::default() };
+        sim.commit();
+        Ok(sim)
+    }
+    /// Puts the simulation into a state that depends on its physical state alone: forces
+    /// re-solved on the current network from the current positions, factor caches emptied,
+    /// neighbour list due for a rebuild. A run that canonicalises at the same strains as a
+    /// run restored from its checkpoints follows the same trajectory bit for bit.
+    pub fn canonicalize(&mut self) -> Result<()> {
+        self.epoch += 1;
+        let (net, mask) = (self.net.clone(), self.mask.clone());
+        let geo = self.geometry(&self.pos, self.bx, &net);
+        let j = self.factor(&net, &mask, &geo, self.epoch);
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa)?;
+        for (m, _, _) in self.cache.drain(..) {
+            self.evicted.symbolic += m.n_symbolic;
+            self.evicted.numeric += m.n_numeric;
+            self.evicted.solves += m.n_solves;
+        }
+        self.ngeo = geo;
+        self.fnet = f;
+        self.kappa = kappa;
+        self.commit();
+        self.nlist.valid = false;
+        Ok(())
     }
     /// Work counters.
     pub fn stats(&self) -> Stats {
@@ -424,6 +614,8 @@ where
     pub fn reset_log(&mut self) {
         self.strain = 0.0;
         self.events.clear();
+        self.n_events = 0;
+        self.n_collisions = 0;
     }
 
     /// Switches the ensemble (e.g. from compression to constant volume) and re-solves.
@@ -899,7 +1091,14 @@ where
         if !(strain.is_finite() && strain >= 0.0) {
             return Err(AsmError::invalid("strain", strain, "a finite number >= 0"));
         }
-        let target = self.strain + strain;
+        self.run_to(self.strain + strain)
+    }
+
+    /// Advances until the accumulated strain reaches `target` (nothing if it already has).
+    pub fn run_to(&mut self, target: f64) -> Result<()> {
+        if !target.is_finite() {
+            return Err(AsmError::invalid("strain", target, "a finite number"));
+        }
         while self.strain < target {
             let remaining = target - self.strain;
             self.step(remaining)?;
@@ -1114,7 +1313,9 @@ where
             for c in dropped {
                 let (i, k) = before[c];
                 self.stats.openings += 1;
+                self.n_events += 1;
                 self.events.push(Event {
+                    id: self.n_events - 1,
                     kind: EventKind::Opening,
                     strain: self.strain,
                     i,
@@ -1125,6 +1326,8 @@ where
                     omega_c: f64::NAN,
                     delta_sigma: f64::NAN,
                     opened: Vec::new(),
+                    pre: None,
+                    fields: None,
                 });
             }
             self.settle()?;
@@ -1156,6 +1359,9 @@ where
     /// Resolves the collision of the pair (i, k) arriving at relative radial velocity `v_coll`.
     /// Returns false (and logs nothing) if the pair ends without a contact force.
     fn collide(&mut self, i: u32, k: u32, v_coll: f64) -> Result<bool> {
+        let index = self.n_collisions;
+        let pre = Observe::due(self.observe.pre_state_every, index).then(|| self.pre_state());
+        self.stats.pre_states += pre.is_some() as u64;
         let mut cand = self.contacts.clone();
         let at = cand.binary_search(&(i, k)).unwrap_err();
         cand.insert(at, (i, k));
@@ -1167,19 +1373,37 @@ where
             .cloned()
             .zip(self.forces.iter().cloned())
             .collect();
-        // linear response on the network with every old contact kept (DESIGN §2)
-        let geo = self.geometry(&self.pos, self.bx, &cand);
         let all = vec![true; cand.len()];
-        let j = self.factor(&cand, &all, &geo, self.epoch);
-        let mut e = vec![0.0; cand.len()];
-        e[at] = 1.0;
-        let x = self.solve_refined(j, &e);
-        let omega_v = x[at];
-        let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
-        let f_coll = df[at];
-        let omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
-        let delta_sigma =
-            -geo.gamma.iter().zip(&df).map(|(g, d)| g * d).sum::<f64>() / self.volume();
+        let want_fields = Observe::due(self.observe.fields_every, index);
+        let (mut f_coll, mut omega_v, mut omega_c, mut delta_sigma) = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
+        let mut fields = None;
+        if Observe::due(self.observe.response_every, index) || want_fields {
+            // linear response on the network with every old contact kept (DESIGN §2)
+            let geo = self.geometry(&self.pos, self.bx, &cand);
+            let j = self.factor(&cand, &all, &geo, self.epoch);
+            let mut e = vec![0.0; cand.len()];
+            e[at] = 1.0;
+            let x = self.solve_refined(j, &e);
+            self.stats.responses += 1;
+            omega_v = x[at];
+            let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
+            f_coll = df[at];
+            omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
+            delta_sigma = -geo.gamma.iter().zip(&df).map(|(g, d)| g * d).sum::<f64>() / self.volume();
+            if want_fields {
+                self.stats.fields += 1;
+                let dv = self.vna_of(&cand, &geo.normals, &df);
+                fields = Some(Box::new(Fields {
+                    contacts: cand.clone(),
+                    forces: f0.clone(),
+                    delta_f: df,
+                    delta_v: dv.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()).collect(),
+                    positions: self.pos.iter().flat_map(|p| p.iter().cloned().collect::<Vec<_>>()).collect(),
+                    box_length: self.bx.length,
+                    offset: self.bx.offset,
+                }));
+            }
+        }
         // the real post-collision state
         self.solve_lcp(cand, f0, all)?;
         if !self.is_contact((i, k)) {
@@ -1194,7 +1418,10 @@ where
         self.settle()?;
         self.stats.collisions += 1;
         self.stats.openings += opened.len() as u64;
+        self.n_events += 1;
+        self.n_collisions += 1;
         self.events.push(Event {
+            id: self.n_events - 1,
             kind: EventKind::Collision,
             strain: self.strain,
             i,
@@ -1205,6 +1432,8 @@ where
             omega_c,
             delta_sigma,
             opened,
+            pre,
+            fields,
         });
         Ok(true)
     }

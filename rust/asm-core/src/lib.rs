@@ -6,12 +6,14 @@
 pub mod broadphase;
 pub mod engine;
 pub mod error;
+pub mod observe;
 pub mod params;
 pub mod prepare;
 pub mod solver;
 
 pub use broadphase::{BroadPhase, Dim, LeBox};
-pub use engine::{Event, EventKind, Simulation, Stats};
+pub use engine::{Event, EventKind, SavedState, Simulation, Stats};
+pub use observe::{rattlers, Fields, Observe, PreState};
 pub use error::{AsmError, Result};
 pub use params::{Accuracy, Ensemble};
 pub use prepare::{prepare, PrepareParams, Sizes, Target};

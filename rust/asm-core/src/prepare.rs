@@ -6,6 +6,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::broadphase::{BroadPhase, Dim};
 use crate::engine::Simulation;
 use crate::error::{AsmError, Result};
+use crate::observe::Observe;
 use crate::params::{Accuracy, Ensemble};
 
 /// Particle size distribution, with number-mean diameter 1.
@@ -225,6 +226,7 @@ where
         Target::Pressure(target) => {
             let ens = Ensemble::Pressure { target, max_compression_rate: p.max_compression_rate };
             let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
+            sim.set_observe(Observe::NONE);
             // compress at the capped rate until the pressure constraint takes over
             let budget = 20.0 + 10.0 * (1.0 / phi0).ln() / p.max_compression_rate;
             while sim.dilation_rate() <= -p.max_compression_rate {
@@ -248,6 +250,7 @@ where
             // flowing state reaches lets rigid loops through the box dilate instead of jamming
             let ens = Ensemble::Pressure { target: 1e7, max_compression_rate: p.max_compression_rate };
             let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
+            sim.set_observe(Observe::NONE);
             if phi > sim.packing_fraction() {
                 let budget = 20.0 + 10.0 * (phi / phi0).ln() / p.max_compression_rate;
                 sim.compress_to(phi, budget)?;
@@ -258,5 +261,6 @@ where
     };
     sim.run(p.equilibration_strain)?;
     sim.reset_log();
+    sim.set_observe(Observe::default());
     Ok(sim)
 }

@@ -2,7 +2,8 @@
 //! lives in the `asm_rs` package; this crate only converts arrays and errors.
 
 use asm_core::{
-    prepare, Accuracy, AsmError, BroadPhase, Dim, Ensemble, EventKind, PrepareParams, Simulation, Sizes, Target,
+    prepare, Accuracy, AsmError, BroadPhase, Dim, Ensemble, Event, EventKind, Observe, PrepareParams, SavedState,
+    Simulation, Sizes, Stats, Target,
 };
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::PyRuntimeError;
@@ -48,8 +49,16 @@ trait AnySim: Send + Sync {
     fn ensemble(&self) -> Ensemble;
     fn accuracy(&self) -> Accuracy;
     fn triplets(&self) -> Vec<(usize, usize, f64)>;
-    fn events(&self) -> &[asm_core::Event];
-    fn stats(&self) -> asm_core::Stats;
+    fn events(&self) -> &[Event];
+    fn take_events(&mut self) -> Vec<Event>;
+    fn stats(&self) -> Stats;
+    fn run_to(&mut self, target: f64) -> asm_core::Result<()>;
+    fn observe(&self) -> Observe;
+    fn set_observe(&mut self, o: Observe);
+    fn n_events(&self) -> u64;
+    fn rattlers(&self) -> Vec<bool>;
+    fn canonicalize(&mut self) -> asm_core::Result<()>;
+    fn save(&self) -> SavedState;
 }
 
 impl<const D: usize> AnySim for Simulation<D>
@@ -116,11 +125,35 @@ where
     fn triplets(&self) -> Vec<(usize, usize, f64)> {
         self.constraint_triplets()
     }
-    fn events(&self) -> &[asm_core::Event] {
+    fn events(&self) -> &[Event] {
         Simulation::events(self)
     }
-    fn stats(&self) -> asm_core::Stats {
+    fn take_events(&mut self) -> Vec<Event> {
+        Simulation::take_events(self)
+    }
+    fn stats(&self) -> Stats {
         Simulation::stats(self)
+    }
+    fn run_to(&mut self, target: f64) -> asm_core::Result<()> {
+        Simulation::run_to(self, target)
+    }
+    fn observe(&self) -> Observe {
+        Simulation::observe(self)
+    }
+    fn set_observe(&mut self, o: Observe) {
+        Simulation::set_observe(self, o)
+    }
+    fn n_events(&self) -> u64 {
+        Simulation::n_events(self)
+    }
+    fn rattlers(&self) -> Vec<bool> {
+        Simulation::rattlers(self)
+    }
+    fn canonicalize(&mut self) -> asm_core::Result<()> {
+        Simulation::canonicalize(self)
+    }
+    fn save(&self) -> SavedState {
+        Simulation::save(self)
     }
 }
 
@@ -385,41 +418,226 @@ impl PySimulation {
             PyArray1::from_vec(py, t.iter().map(|x| x.2).collect()),
         )
     }
-    /// Event columns as a dict of NumPy arrays (NaN where a column does not apply).
-    fn event_columns<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let ev = self.inner.events();
+    /// Event columns as a dict of NumPy arrays (NaN where a column does not apply); with
+    /// `take`, the events leave the simulation (their ids go on counting).
+    #[pyo3(signature = (take=false))]
+    fn event_columns<'py>(&mut self, py: Python<'py>, take: bool) -> PyResult<Bound<'py, PyDict>> {
+        let taken;
+        let ev: &[Event] = if take {
+            taken = self.inner.take_events();
+            &taken
+        } else {
+            self.inner.events()
+        };
+        event_dict(py, ev, self.inner.dim())
+    }
+    /// Advances until the accumulated strain reaches `target`, releasing the GIL.
+    fn run_to(&mut self, py: Python<'_>, target: f64) -> PyResult<()> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.run_to(target)).map_err(|e| to_pyerr(py, e))
+    }
+    /// Re-solves on the current network and empties the caches (see the core's docs).
+    fn canonicalize(&mut self, py: Python<'_>) -> PyResult<()> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.canonicalize()).map_err(|e| to_pyerr(py, e))
+    }
+    /// Sampling periods (every k-th collision, 0 = never) of the per-collision observables.
+    #[pyo3(signature = (response_every, pre_state_every, fields_every))]
+    fn set_observe(&mut self, response_every: u64, pre_state_every: u64, fields_every: u64) {
+        self.inner.set_observe(Observe { response_every, pre_state_every, fields_every });
+    }
+    fn observe(&self) -> (u64, u64, u64) {
+        let o = self.inner.observe();
+        (o.response_every, o.pre_state_every, o.fields_every)
+    }
+    #[getter]
+    fn n_events(&self) -> u64 {
+        self.inner.n_events()
+    }
+    fn rattlers<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
+        PyArray1::from_vec(py, self.inner.rattlers())
+    }
+    /// The checkpoint state as a dict of arrays and numbers (exact float64 values).
+    fn save<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let st = self.inner.save();
         let d = PyDict::new(py);
-        let col = |f: &dyn Fn(&asm_core::Event) -> f64| PyArray1::from_vec(py, ev.iter().map(f).collect());
-        d.set_item("is_collision", PyArray1::from_vec(py, ev.iter().map(|e| e.kind == EventKind::Collision).collect()))?;
-        d.set_item("strain", col(&|e| e.strain))?;
-        d.set_item("i", PyArray1::from_vec(py, ev.iter().map(|e| e.i as i64).collect()))?;
-        d.set_item("k", PyArray1::from_vec(py, ev.iter().map(|e| e.k as i64).collect()))?;
-        d.set_item("v_coll", col(&|e| e.v_coll))?;
-        d.set_item("f_coll", col(&|e| e.f_coll))?;
-        d.set_item("omega_v", col(&|e| e.omega_v))?;
-        d.set_item("omega_c", col(&|e| e.omega_c))?;
-        d.set_item("delta_sigma", col(&|e| e.delta_sigma))?;
-        d.set_item("n_opened", PyArray1::from_vec(py, ev.iter().map(|e| e.opened.len() as i64).collect()))?;
-        let f_open: Vec<Vec<f64>> = ev.iter().map(|e| e.opened.iter().map(|o| o.2).collect()).collect();
-        d.set_item("f_open", f_open)?;
+        d.set_item("dim", self.inner.dim())?;
+        d.set_item("positions", PyArray1::from_vec(py, st.positions))?;
+        d.set_item("radii", PyArray1::from_vec(py, st.radii))?;
+        d.set_item("box_length", st.box_length)?;
+        d.set_item("offset", st.offset)?;
+        d.set_item("strain", st.strain)?;
+        let (ens, target, rate) = match st.ensemble {
+            Ensemble::Volume => ("volume", f64::NAN, f64::NAN),
+            Ensemble::Pressure { target, max_compression_rate } => ("pressure", target, max_compression_rate),
+        };
+        d.set_item("ensemble", ens)?;
+        d.set_item("target_pressure", target)?;
+        d.set_item("max_compression_rate", rate)?;
+        let a = st.accuracy;
+        d.set_item(
+            "accuracy",
+            PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin]),
+        )?;
+        let o = st.observe;
+        d.set_item("observe", PyArray1::from_vec(py, vec![o.response_every, o.pre_state_every, o.fields_every]))?;
+        d.set_item("net", PyArray1::from_vec(py, st.net.iter().flat_map(|&(i, k)| [i as i64, k as i64]).collect()))?;
+        d.set_item("mask", PyArray1::from_vec(py, st.mask))?;
+        d.set_item("forces", PyArray1::from_vec(py, st.forces))?;
+        d.set_item("kappa", st.kappa)?;
+        d.set_item("n_events", st.n_events)?;
+        d.set_item("n_collisions", st.n_collisions)?;
+        d.set_item("stats", stats_dict(py, st.stats)?)?;
         Ok(d)
+    }
+    /// A simulation rebuilt from `save()`'s dict.
+    #[staticmethod]
+    fn restore(py: Python<'_>, d: &Bound<'_, PyDict>) -> PyResult<Self> {
+        let get = |k: &str| -> PyResult<Bound<'_, PyAny>> {
+            d.get_item(k)?.ok_or_else(|| to_pyerr(py, AsmError::invalid("checkpoint", format!("no {k:?}"), "a dict from save()")))
+        };
+        let vec_f = |k: &str| -> PyResult<Vec<f64>> { get(k)?.extract() };
+        let dim: usize = get("dim")?.extract()?;
+        let acc = vec_f("accuracy")?;
+        let obs: Vec<u64> = get("observe")?.extract()?;
+        let net: Vec<i64> = get("net")?.extract()?;
+        let ens: String = get("ensemble")?.extract()?;
+        let ensemble = match ens.as_str() {
+            "volume" => Ensemble::Volume,
+            _ => Ensemble::Pressure {
+                target: get("target_pressure")?.extract()?,
+                max_compression_rate: get("max_compression_rate")?.extract()?,
+            },
+        };
+        if acc.len() != 6 || obs.len() != 3 || net.len() % 2 != 0 {
+            return Err(to_pyerr(py, AsmError::invalid("checkpoint", "malformed accuracy/observe/net", "a dict from save()")));
+        }
+        let sd: Bound<'_, PyDict> = get("stats")?.cast_into()?;
+        let stat = |k: &str| -> PyResult<u64> { Ok(sd.get_item(k)?.map(|v| v.extract()).transpose()?.unwrap_or(0)) };
+        let stats = Stats {
+            collisions: stat("collisions")?,
+            openings: stat("openings")?,
+            steps: stat("steps")?,
+            rejected_steps: stat("rejected_steps")?,
+            lcp_iterations: stat("lcp_iterations")?,
+            neighbour_rebuilds: stat("neighbour_rebuilds")?,
+            symbolic: stat("symbolic_factorizations")?,
+            numeric: stat("numeric_factorizations")?,
+            solves: stat("solves")?,
+            prox_steps: stat("prox_steps")?,
+            responses: stat("responses")?,
+            pre_states: stat("pre_states")?,
+            fields: stat("fields")?,
+        };
+        let st = SavedState {
+            positions: vec_f("positions")?,
+            radii: vec_f("radii")?,
+            box_length: get("box_length")?.extract()?,
+            offset: get("offset")?.extract()?,
+            strain: get("strain")?.extract()?,
+            ensemble,
+            accuracy: Accuracy {
+                max_step: acc[0],
+                max_displacement: acc[1],
+                event_tol: acc[2],
+                force_tol: acc[3],
+                projection_tol: acc[4],
+                skin: acc[5],
+            },
+            observe: Observe { response_every: obs[0], pre_state_every: obs[1], fields_every: obs[2] },
+            net: net.chunks_exact(2).map(|c| (c[0] as u32, c[1] as u32)).collect(),
+            mask: get("mask")?.extract()?,
+            forces: vec_f("forces")?,
+            kappa: get("kappa")?.extract()?,
+            n_events: get("n_events")?.extract()?,
+            n_collisions: get("n_collisions")?.extract()?,
+            stats,
+        };
+        let r: asm_core::Result<Box<dyn AnySim>> = match dim {
+            2 => Simulation::<2>::restore(st).map(|s| Box::new(s) as Box<dyn AnySim>),
+            3 => Simulation::<3>::restore(st).map(|s| Box::new(s) as Box<dyn AnySim>),
+            d => Err(AsmError::invalid("dim", d, "2 or 3")),
+        };
+        Ok(PySimulation { inner: r.map_err(|e| to_pyerr(py, e))? })
     }
     /// Work counters as a dict.
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let s = self.inner.stats();
-        let d = PyDict::new(py);
-        d.set_item("collisions", s.collisions)?;
-        d.set_item("openings", s.openings)?;
-        d.set_item("steps", s.steps)?;
-        d.set_item("rejected_steps", s.rejected_steps)?;
-        d.set_item("lcp_iterations", s.lcp_iterations)?;
-        d.set_item("neighbour_rebuilds", s.neighbour_rebuilds)?;
-        d.set_item("symbolic_factorizations", s.symbolic)?;
-        d.set_item("numeric_factorizations", s.numeric)?;
-        d.set_item("solves", s.solves)?;
-        d.set_item("prox_steps", s.prox_steps)?;
-        Ok(d)
+        stats_dict(py, self.inner.stats())
     }
+}
+
+fn stats_dict<'py>(py: Python<'py>, s: Stats) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("collisions", s.collisions)?;
+    d.set_item("openings", s.openings)?;
+    d.set_item("steps", s.steps)?;
+    d.set_item("rejected_steps", s.rejected_steps)?;
+    d.set_item("lcp_iterations", s.lcp_iterations)?;
+    d.set_item("neighbour_rebuilds", s.neighbour_rebuilds)?;
+    d.set_item("symbolic_factorizations", s.symbolic)?;
+    d.set_item("numeric_factorizations", s.numeric)?;
+    d.set_item("solves", s.solves)?;
+    d.set_item("prox_steps", s.prox_steps)?;
+    d.set_item("responses", s.responses)?;
+    d.set_item("pre_states", s.pre_states)?;
+    d.set_item("fields", s.fields)?;
+    Ok(d)
+}
+
+/// Columns of a list of events; pre-collision states as NaN-filled columns with `has_pre`,
+/// response fields as a list with one dict (or None) per event.
+fn event_dict<'py>(py: Python<'py>, ev: &[Event], dim: usize) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let col = |f: &dyn Fn(&Event) -> f64| PyArray1::from_vec(py, ev.iter().map(f).collect());
+    let icol = |f: &dyn Fn(&Event) -> i64| PyArray1::from_vec(py, ev.iter().map(f).collect());
+    d.set_item("id", icol(&|e| e.id as i64))?;
+    d.set_item("is_collision", PyArray1::from_vec(py, ev.iter().map(|e| e.kind == EventKind::Collision).collect()))?;
+    d.set_item("strain", col(&|e| e.strain))?;
+    d.set_item("i", icol(&|e| e.i as i64))?;
+    d.set_item("k", icol(&|e| e.k as i64))?;
+    d.set_item("v_coll", col(&|e| e.v_coll))?;
+    d.set_item("f_coll", col(&|e| e.f_coll))?;
+    d.set_item("omega_v", col(&|e| e.omega_v))?;
+    d.set_item("omega_c", col(&|e| e.omega_c))?;
+    d.set_item("delta_sigma", col(&|e| e.delta_sigma))?;
+    d.set_item("n_opened", icol(&|e| e.opened.len() as i64))?;
+    let f_open: Vec<Vec<f64>> = ev.iter().map(|e| e.opened.iter().map(|o| o.2).collect()).collect();
+    d.set_item("f_open", f_open)?;
+    let open_i: Vec<Vec<i64>> = ev.iter().map(|e| e.opened.iter().map(|o| o.0 as i64).collect()).collect();
+    let open_k: Vec<Vec<i64>> = ev.iter().map(|e| e.opened.iter().map(|o| o.1 as i64).collect()).collect();
+    d.set_item("open_i", open_i)?;
+    d.set_item("open_k", open_k)?;
+    d.set_item("has_pre", PyArray1::from_vec(py, ev.iter().map(|e| e.pre.is_some()).collect()))?;
+    let pre = |f: &dyn Fn(&asm_core::PreState) -> f64| col(&|e| e.pre.as_ref().map_or(f64::NAN, f));
+    d.set_item("pressure", pre(&|p| p.pressure))?;
+    d.set_item("shear_stress", pre(&|p| p.shear_stress))?;
+    d.set_item("n_contacts", pre(&|p| p.n_contacts as f64))?;
+    d.set_item("z", pre(&|p| p.z))?;
+    d.set_item("z_rattler_free", pre(&|p| p.z_rattler_free))?;
+    d.set_item("n_rattlers", pre(&|p| p.n_rattlers as f64))?;
+    d.set_item("f_min", pre(&|p| p.f_min))?;
+    d.set_item("rms_vna", pre(&|p| p.rms_vna))?;
+    let fields = pyo3::types::PyList::empty(py);
+    for e in ev {
+        match &e.fields {
+            None => fields.append(py.None())?,
+            Some(f) => {
+                let fd = PyDict::new(py);
+                let m = f.contacts.len();
+                let pairs: Vec<i64> = f.contacts.iter().flat_map(|&(i, k)| [i as i64, k as i64]).collect();
+                fd.set_item("contacts", PyArray1::from_vec(py, pairs).reshape([m, 2])?)?;
+                fd.set_item("forces", PyArray1::from_vec(py, f.forces.clone()))?;
+                fd.set_item("delta_f", PyArray1::from_vec(py, f.delta_f.clone()))?;
+                fd.set_item("delta_v", flat2(py, f.delta_v.clone(), dim)?)?;
+                fd.set_item("positions", flat2(py, f.positions.clone(), dim)?)?;
+                fd.set_item("box_length", f.box_length)?;
+                fd.set_item("offset", f.offset)?;
+                fields.append(fd)?;
+            }
+        }
+    }
+    d.set_item("fields", fields)?;
+    Ok(d)
 }
 
 fn flat2<'py>(py: Python<'py>, v: Vec<f64>, d: usize) -> PyResult<Bound<'py, PyAny>> {

@@ -1,2 +1,3 @@
 //! Integration tests of asm-core (one binary).
 mod analytic;
+mod checkpoint;

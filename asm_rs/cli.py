@@ -1,0 +1,86 @@
+"""The ``asm-rs`` command.
+
+    asm-rs run SCENE.toml --out DIR     run a scene into a run folder (progress on stderr)
+    asm-rs run --resume DIR             continue a run from its last checkpoint
+    asm-rs info DIR                     summary of a run folder
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from ._asm_rs import __version__
+from .errors import AsmError
+from .runner import info, run_scene
+
+
+def _run(a: argparse.Namespace) -> int:
+    if a.resume is not None:
+        if a.scene is not None or a.out is not None:
+            sys.stderr.write("asm-rs run: --resume DIR takes no SCENE and no --out\n")
+            return 2
+        out = run_scene(None, a.resume, resume=True, progress=not a.quiet)
+    else:
+        if a.scene is None or a.out is None:
+            sys.stderr.write("asm-rs run: give SCENE.toml --out DIR, or --resume DIR\n")
+            return 2
+        out = run_scene(a.scene, a.out, progress=not a.quiet)
+    return _info_exit(out, strict=True)
+
+
+def _info_exit(out: object, strict: bool = False) -> int:
+    """Prints the summary; with ``strict`` the exit code says whether the run ended well."""
+    d = info(out)  # type: ignore[arg-type]
+    state = d["status"].get("state", "unknown")
+    if not _quiet:
+        print(_summary(d))
+    return 0 if not strict or state in ("done", "interrupted") else 1
+
+
+def _summary(d: dict[str, object]) -> str:
+    scene = d["scene"]
+    st: dict[str, object] = d["status"]  # type: ignore[assignment]
+    s, e, r = scene.system, scene.ensemble, scene.run  # type: ignore[attr-defined]
+    target = f"p* = {e.pressure:g}" if e.kind == "pressure" else f"phi = {e.phi:g}"
+    lines = [
+        f"scene: {s.dim}D, N = {s.n}, {s.sizes} (ratio {s.size_ratio:g}), seed {s.seed}, {target}",
+        f"state: {st.get('state', 'unknown')} at strain {float(st.get('strain', 0.0)):.6g} of {r.strain:g}"  # type: ignore[arg-type]
+        + (f"  ({st['error']})" if "error" in st else ""),
+        f"asm_rs {st.get('asm_rs_version', '?')}",
+        "tables:",
+    ]
+    rows: dict[str, int] = d["rows"]  # type: ignore[assignment]
+    lines += [f"  {name:<22} {n:>10} rows" for name, n in rows.items()]
+    return "\n".join(lines)
+
+
+_quiet = False
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    global _quiet
+    ap = argparse.ArgumentParser(prog="asm-rs", description="Affine solvent model runs: scenes in, Parquet out.")
+    ap.add_argument("--version", action="version", version=f"asm-rs {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a scene (or resume a run)")
+    r.add_argument("scene", nargs="?", help="scene TOML file")
+    r.add_argument("--out", help="run folder to create")
+    r.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
+    r.set_defaults(func=_run)
+    i = sub.add_parser("info", help="summary of a run folder")
+    i.add_argument("dir")
+    i.set_defaults(func=lambda a: _info_exit(a.dir))
+    a = ap.parse_args(argv)
+    _quiet = bool(getattr(a, "quiet", False))
+    try:
+        return int(a.func(a))
+    except AsmError as e:
+        sys.stderr.write(f"asm-rs: {type(e).__name__}: {e}\n")
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

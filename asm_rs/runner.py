@@ -1,0 +1,571 @@
+"""Running a scene into a run folder of Parquet tables, with checkpoints and resume.
+
+Layout of a run folder::
+
+    DIR/scene.toml              the scene, as validated
+    DIR/status.json             state (running, done, interrupted, failed), strain, error
+    DIR/checkpoint.npz          the last checkpoint (engine state and table positions)
+    DIR/<table>/part-000000.parquet, part-000001.parquet, ...
+
+Each table is a Parquet dataset: a folder of complete files, each written to a temporary name
+and renamed into place, so a crash loses at most the rows not yet flushed and never leaves a
+corrupt file. ``polars.read_parquet(DIR/"collisions")`` and ``pandas.read_parquet`` read a
+table directly. Every file carries the scene (JSON), the asm_rs version and the seed in its
+key-value metadata.
+
+The runner stops at every multiple of ``run.chunk`` and of each sampling interval; at every
+stop the engine is canonicalised (forces re-solved, caches emptied), so a run resumed from a
+checkpoint continues bit for bit: no event lost, none duplicated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ._asm_rs import __version__
+from ._simulation import Simulation
+from .errors import AsmError, InputError
+from .scene import Scene
+
+__all__ = ["run_scene", "info", "TABLES", "read_table"]
+
+#: Every table a run can write.
+TABLES = (
+    "collisions",
+    "openings",
+    "timeseries",
+    "snapshots",
+    "snapshot_contacts",
+    "response_forces",
+    "response_velocities",
+    "velocity_correlation",
+)
+
+_GRID_EPS = 1e-9
+
+
+def _on_grid(t: float, step: float) -> bool:
+    x = t / step
+    return abs(x - round(x)) < _GRID_EPS
+
+
+def _next_on_grid(t: float, step: float) -> float:
+    return (math.floor(t / step + _GRID_EPS) + 1) * step
+
+
+def _write_atomic(path: Path, write: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class _Table:
+    """A table written as numbered Parquet parts, flushed in groups of rows."""
+
+    def __init__(self, root: Path, name: str, metadata: dict[bytes, bytes], flush_rows: int, parts: int) -> None:
+        self.dir = root / name
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.metadata = metadata
+        self.flush_rows = flush_rows
+        self.parts = parts
+        self.buffer: list[pa.Table] = []
+        self.buffered = 0
+
+    def append(self, t: pa.Table) -> None:
+        if t.num_rows == 0:
+            return
+        self.buffer.append(t)
+        self.buffered += t.num_rows
+        if self.buffered >= self.flush_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.buffer:
+            return
+        t = pa.concat_tables(self.buffer)
+        t = t.replace_schema_metadata({**(t.schema.metadata or {}), **self.metadata})
+        path = self.dir / f"part-{self.parts:06d}.parquet"
+        _write_atomic(path, lambda p: pq.write_table(t, p, compression="zstd"))
+        self.parts += 1
+        self.buffer.clear()
+        self.buffered = 0
+
+    def truncate(self) -> None:
+        """Removes parts written after the checkpoint this table was restored to."""
+        for p in self.dir.glob("part-*.parquet"):
+            if int(p.stem.split("-")[1]) >= self.parts:
+                p.unlink()
+        for p in self.dir.glob(".*.tmp"):
+            p.unlink()
+
+
+@dataclass
+class _Progress:
+    total: float
+    enabled: bool
+    t0: float = field(default_factory=time.perf_counter)
+    ev0: int = 0
+    strain0: float = 0.0
+    last: float = 0.0
+
+    def update(self, sim: Simulation, final: bool = False) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (not final and now - self.last < 0.25):
+            return
+        self.last = now
+        done = min(sim.strain / self.total, 1.0)
+        wall = max(time.perf_counter() - self.t0, 1e-9)
+        rate = (sim.n_events - self.ev0) / wall
+        speed = (sim.strain - self.strain0) / wall
+        eta = (self.total - sim.strain) / speed if speed > 0 else float("inf")
+        z = 2 * len(sim.forces) / sim.n
+        bar = "#" * int(28 * done)
+        eta_s = "--" if not math.isfinite(eta) else f"{int(eta) // 60}m{int(eta) % 60:02d}s"
+        sys.stderr.write(
+            f"\r[{bar:<28}] strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | "
+            f"p {sim.pressure:.4g} | z {z:.3f} | eta {eta_s} "
+        )
+        if final:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _status(out: Path, **kw: Any) -> None:
+    d = {"asm_rs_version": __version__, **kw}
+    _write_atomic(out / "status.json", lambda p: p.write_text(json.dumps(d, indent=1)))
+
+
+class _Run:
+    """State of one run between stops."""
+
+    def __init__(self, scene: Scene, out: Path, sim: Simulation, parts: dict[str, int], meta: dict[str, Any]) -> None:
+        self.scene = scene
+        self.out = out
+        self.sim = sim
+        obs = scene.observables
+        md = {
+            b"asm_rs.scene": scene.to_json().encode(),
+            b"asm_rs.version": __version__.encode(),
+            b"asm_rs.seed": str(scene.system.seed).encode(),
+        }
+        wanted = [name for name in TABLES if self._wants(name)]
+        self.tables = {
+            name: _Table(out, name, md, scene.run.flush_rows, parts.get(name, 0)) for name in wanted
+        }
+        self.n_collisions: int = meta.get("n_collisions", 0)
+        # open velocity-correlation windows: origin strain -> V_na at the origin
+        self.vc_refs: dict[float, np.ndarray] = {float(k): np.asarray(v) for k, v in meta.get("vc_refs", {}).items()}
+        c = obs.collisions
+        sim.set_observe(
+            response_every=c.every if c is not None and c.response else 0,
+            pre_state_every=c.every if c is not None and c.pre_state else 0,
+            fields_every=obs.response_fields.every if obs.response_fields is not None else 0,
+        )
+
+    def _wants(self, name: str) -> bool:
+        o = self.scene.observables
+        return {
+            "collisions": o.collisions,
+            "openings": o.openings,
+            "timeseries": o.timeseries,
+            "snapshots": o.snapshots,
+            "snapshot_contacts": o.snapshots,
+            "response_forces": o.response_fields,
+            "response_velocities": o.response_fields,
+            "velocity_correlation": o.velocity_correlation,
+        }[name] is not None
+
+    # ------------------------------------------------------------------ stops
+
+    def stops(self) -> Iterator[float]:
+        """The stops after the current strain, up to the end of the run."""
+        total = self.scene.run.strain
+        while True:
+            t = self.sim.strain
+            if t >= total * (1 - 1e-12):
+                return
+            grids = [self.scene.run.chunk, self.scene.run.checkpoint_every]
+            o = self.scene.observables
+            if o.timeseries is not None:
+                grids.append(o.timeseries.interval)
+            if o.snapshots is not None:
+                grids.append(o.snapshots.interval)
+            if o.velocity_correlation is not None:
+                grids.append(o.velocity_correlation.origin_every)
+                if self.vc_refs:
+                    grids.append(o.velocity_correlation.interval)
+            yield min(min(_next_on_grid(t, g) for g in grids), total)
+
+    def at_stop(self, t: float) -> None:
+        self.sim.canonicalize()
+        self._events()
+        o = self.scene.observables
+        if o.timeseries is not None and _on_grid(t, o.timeseries.interval):
+            self._timeseries()
+        if o.snapshots is not None and _on_grid(t, o.snapshots.interval):
+            self._snapshot()
+        if o.velocity_correlation is not None:
+            self._velocity_correlation(t)
+
+    def checkpoint_due(self, t: float) -> bool:
+        return _on_grid(t, self.scene.run.checkpoint_every) or t >= self.scene.run.strain * (1 - 1e-12)
+
+    # ------------------------------------------------------------------ tables
+
+    def _events(self) -> None:
+        c = self.sim.take_events()
+        coll = np.asarray(c["is_collision"], dtype=bool)
+        o = self.scene.observables
+        if "openings" in self.tables:
+            m = ~coll
+            self.tables["openings"].append(
+                pa.table({
+                    "id": pa.array(np.asarray(c["id"])[m]),
+                    "strain": pa.array(np.asarray(c["strain"])[m]),
+                    "i": pa.array(np.asarray(c["i"])[m]),
+                    "k": pa.array(np.asarray(c["k"])[m]),
+                })
+            )
+        idx = np.flatnonzero(coll)
+        numbers = self.n_collisions + np.arange(len(idx))
+        self.n_collisions += len(idx)
+        if "collisions" in self.tables and o.collisions is not None:
+            sel = idx[numbers % o.collisions.every == 0]
+            self.tables["collisions"].append(self._collision_rows(c, sel, numbers[numbers % o.collisions.every == 0]))
+        if "response_forces" in self.tables:
+            self._fields(c, idx)
+
+    def _collision_rows(self, c: dict[str, Any], sel: np.ndarray, numbers: np.ndarray) -> pa.Table:
+        o = self.scene.observables.collisions
+        assert o is not None
+        col = lambda name: pa.array(np.asarray(c[name])[sel])  # noqa: E731
+        lists = lambda name, t: pa.array([c[name][j] for j in sel], pa.list_(t))  # noqa: E731
+        d: dict[str, pa.Array] = {
+            "id": col("id"),
+            "collision": pa.array(numbers.astype(np.int64)),
+            "strain": col("strain"),
+            "i": col("i"),
+            "k": col("k"),
+            "v_coll": col("v_coll"),
+        }
+        if o.response:
+            for name in ("f_coll", "omega_v", "omega_c", "delta_sigma"):
+                d[name] = col(name)
+        d["n_opened"] = col("n_opened")
+        d["open_i"] = lists("open_i", pa.int64())
+        d["open_k"] = lists("open_k", pa.int64())
+        d["f_open"] = lists("f_open", pa.float64())
+        if o.pre_state:
+            dim = self.scene.system.dim
+            for name in ("pressure", "shear_stress", "z", "z_rattler_free"):
+                d[name] = col(name)
+            d["delta_z"] = pa.array(2.0 * dim - np.asarray(c["z_rattler_free"])[sel])
+            d["n_rattlers"] = pa.array(np.asarray(c["n_rattlers"])[sel].astype(np.int64))
+            d["f_min"] = col("f_min")
+            d["rms_vna"] = col("rms_vna")
+            d["n_contacts"] = pa.array(np.asarray(c["n_contacts"])[sel].astype(np.int64))
+        return pa.table(d)
+
+    def _fields(self, c: dict[str, Any], idx: np.ndarray) -> None:
+        axes = "xyz"[: self.scene.system.dim]
+        for j in idx:
+            f = c["fields"][j]
+            if f is None:
+                continue
+            ev = int(c["id"][j])
+            self.tables["response_forces"].append(
+                pa.table({
+                    "id": pa.array(np.full(len(f["forces"]), ev, dtype=np.int64)),
+                    "i": pa.array(f["contacts"][:, 0]),
+                    "k": pa.array(f["contacts"][:, 1]),
+                    "force": pa.array(f["forces"]),
+                    "delta_f": pa.array(f["delta_f"]),
+                })
+            )
+            n = f["positions"].shape[0]
+            d: dict[str, pa.Array] = {
+                "id": pa.array(np.full(n, ev, dtype=np.int64)),
+                "particle": pa.array(np.arange(n, dtype=np.int64)),
+                "radius": pa.array(self.sim.radii),
+            }
+            for a, name in enumerate(axes):
+                d[name] = pa.array(f["positions"][:, a])
+            for a, name in enumerate(axes):
+                d[f"dv_{name}"] = pa.array(f["delta_v"][:, a])
+            d["box_length"] = pa.array(np.full(n, f["box_length"]))
+            d["lees_edwards_offset"] = pa.array(np.full(n, f["offset"]))
+            self.tables["response_velocities"].append(pa.table(d))
+
+    def _timeseries(self) -> None:
+        s = self.sim
+        rat = s.rattlers()
+        contacts = s.contacts
+        keep = ~(rat[contacts[:, 0]] | rat[contacts[:, 1]]) if len(contacts) else np.zeros(0, bool)
+        n_rf = int((~rat).sum())
+        z_rf = 2.0 * int(keep.sum()) / n_rf if n_rf else 0.0
+        p = s.pressure
+        self.tables["timeseries"].append(
+            pa.table({
+                "strain": [s.strain],
+                "pressure": [p],
+                "shear_stress": [s.shear_stress],
+                "mu": [s.shear_stress / p if p > 0 else float("nan")],
+                "phi": [s.packing_fraction],
+                "kappa": [s.dilation_rate],
+                "z": [2.0 * len(contacts) / s.n],
+                "z_rattler_free": [z_rf],
+                "delta_z": [2.0 * s.dim - z_rf],
+                "n_rattlers": pa.array([int(rat.sum())], pa.int64()),
+                "vna2": [float(np.sum(s.nonaffine_velocities**2))],
+                "n_contacts": pa.array([len(contacts)], pa.int64()),
+                "n_events": pa.array([s.n_events], pa.int64()),
+            })
+        )
+
+    def _snapshot(self) -> None:
+        s = self.sim
+        axes = "xyz"[: s.dim]
+        n = s.n
+        d: dict[str, Any] = {
+            "strain": np.full(n, s.strain),
+            "particle": np.arange(n, dtype=np.int64),
+            "radius": s.radii,
+        }
+        pos, vel = s.positions, s.velocities
+        for a, name in enumerate(axes):
+            d[name] = pos[:, a]
+        for a, name in enumerate(axes):
+            d[f"v{name}"] = vel[:, a]
+        d["box_length"] = np.full(n, s.box_length)
+        d["lees_edwards_offset"] = np.full(n, s.lees_edwards_offset)
+        self.tables["snapshots"].append(pa.table(d))
+        c = s.contacts
+        self.tables["snapshot_contacts"].append(
+            pa.table({"strain": np.full(len(c), s.strain), "i": c[:, 0], "k": c[:, 1], "force": s.forces})
+        )
+
+    def _velocity_correlation(self, t: float) -> None:
+        o = self.scene.observables.velocity_correlation
+        assert o is not None
+        v = self.sim.nonaffine_velocities
+        rows: dict[str, list[float]] = {"origin": [], "strain": [], "lag": [], "c": []}
+        for origin, ref in list(self.vc_refs.items()):
+            lag = t - origin
+            if lag > o.window * (1 + 1e-9):
+                del self.vc_refs[origin]
+                continue
+            if _on_grid(lag, o.interval):
+                norm = float(np.sum(ref * ref))
+                rows["origin"].append(origin)
+                rows["strain"].append(t)
+                rows["lag"].append(lag)
+                rows["c"].append(float(np.sum(ref * v)) / norm if norm > 0 else float("nan"))
+        if _on_grid(t, o.origin_every):
+            origin = round(t / o.origin_every) * o.origin_every
+            self.vc_refs[origin] = v.copy()
+            rows["origin"].append(origin)
+            rows["strain"].append(t)
+            rows["lag"].append(0.0)
+            rows["c"].append(1.0)
+        if rows["c"]:
+            self.tables["velocity_correlation"].append(pa.table(rows))
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def checkpoint(self) -> None:
+        for t in self.tables.values():
+            t.flush()
+        st = self.sim.save_state()
+        meta = {
+            "asm_rs_version": __version__,
+            "parts": {name: t.parts for name, t in self.tables.items()},
+            "n_collisions": self.n_collisions,
+            "stats": st.pop("stats"),
+            "vc_origins": list(self.vc_refs),
+        }
+        arrays: dict[str, Any] = {k: np.asarray(v) for k, v in st.items()}
+        for j, ref in enumerate(self.vc_refs.values()):
+            arrays[f"vc_ref_{j}"] = ref
+        arrays["meta"] = np.asarray(json.dumps(meta))
+        _write_atomic(self.out / "checkpoint.npz", lambda p: _savez(p, arrays))
+
+    def flush(self) -> None:
+        for t in self.tables.values():
+            t.flush()
+
+
+def _savez(path: Path, arrays: dict[str, Any]) -> None:
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def _load_checkpoint(out: Path) -> tuple[Simulation, dict[str, Any]]:
+    with np.load(out / "checkpoint.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays.pop("meta")))
+    refs = {}
+    for j, origin in enumerate(meta.get("vc_origins", [])):
+        refs[origin] = arrays.pop(f"vc_ref_{j}")
+    meta["vc_refs"] = refs
+    state: dict[str, Any] = {}
+    for k, v in arrays.items():
+        state[k] = v.tolist()
+    state["stats"] = meta["stats"]
+    return Simulation.restore(state), meta
+
+
+def _prepare(scene: Scene) -> Simulation:
+    s, e = scene.system, scene.ensemble
+    return Simulation.prepare(
+        dim=s.dim,
+        n=s.n,
+        pressure=e.pressure if e.kind == "pressure" else None,
+        phi=e.phi if e.kind == "volume" else None,
+        sizes=s.sizes,
+        size_ratio=s.size_ratio,
+        seed=s.seed,
+        max_compression_rate=e.max_compression_rate,
+        equilibration_strain=scene.prepare.equilibration_strain,
+        accuracy=dict(vars(scene.accuracy)),  # type: ignore[arg-type]
+    )
+
+
+def run_scene(
+    scene: Scene | str | Path | None,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = False,
+) -> Path:
+    """Runs ``scene`` into the run folder ``out`` and returns its path.
+
+    With ``resume=True`` the scene is read from ``out`` (``scene`` may be None) and the run
+    continues from its last checkpoint; a finished run is left as it is. Ctrl-C (SIGINT) stops
+    at the next stop, flushes every table and checkpoints, so that ``resume`` continues it. An
+    engine error flushes what was written, records the error in ``status.json`` and is raised.
+    """
+    out = Path(out)
+    if resume:
+        if not (out / "scene.toml").is_file():
+            raise InputError(f"invalid run folder = {str(out)!r}: no scene.toml there; allowed is a folder made by a run")
+        scene = Scene.load(out / "scene.toml")
+    else:
+        if scene is None:
+            raise InputError("invalid scene = None: allowed is a Scene or the path of a TOML scene")
+        if not isinstance(scene, Scene):
+            scene = Scene.load(scene)
+        if out.exists() and any(out.iterdir()):
+            raise InputError(
+                f"invalid out = {str(out)!r}: the folder exists and is not empty; allowed is a new or "
+                "empty folder (or resume=True to continue the run in it)"
+            )
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8")
+    assert isinstance(scene, Scene)
+
+    if resume and (out / "checkpoint.npz").is_file():
+        sim, meta = _load_checkpoint(out)
+        run = _Run(scene, out, sim, meta["parts"], meta)
+        for t in run.tables.values():
+            t.truncate()
+    else:
+        for name in TABLES:
+            shutil.rmtree(out / name, ignore_errors=True)
+        _status(out, state="preparing", strain=0.0)
+        if progress:
+            sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n} ...\n")
+        sim = _prepare(scene)
+        run = _Run(scene, out, sim, {}, {})
+        sim.canonicalize()
+        run.at_stop(0.0)
+        run.checkpoint()
+
+    bar = _Progress(scene.run.strain, progress, ev0=sim.n_events, strain0=sim.strain)
+    interrupted = False
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        nonlocal interrupted
+        interrupted = True
+
+    old = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
+    # test hook: "KILL:0.17" or "INT:0.12" sends that signal to this process at that strain
+    hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT")
+    hook_sig, hook_at = (hook.split(":") if hook else ("", "inf"))
+    try:
+        _status(out, state="running", strain=sim.strain)
+        for t in run.stops():
+            try:
+                sim.run_to(t)
+            except AsmError as e:
+                run.flush()
+                _status(out, state="failed", strain=sim.strain, error=f"{type(e).__name__}: {e}", stats=sim.stats())
+                raise
+            run.at_stop(t)
+            if t >= float(hook_at):
+                os.kill(os.getpid(), getattr(signal, f"SIG{hook_sig}"))
+                hook_at = "inf"
+            if run.checkpoint_due(t) or interrupted:
+                run.checkpoint()
+                _status(out, state="running", strain=sim.strain, stats=sim.stats())
+            bar.update(sim)
+            if interrupted:
+                bar.update(sim, final=True)
+                _status(out, state="interrupted", strain=sim.strain, stats=sim.stats())
+                if progress:
+                    sys.stderr.write(f"interrupted at strain {sim.strain:.6g}; resume with --resume\n")
+                return out
+        bar.update(sim, final=True)
+        run.checkpoint()
+        _status(out, state="done", strain=sim.strain, stats=sim.stats())
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
+    return out
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def read_table(out: str | Path, table: str) -> pa.Table:
+    """One table of a run folder as a pyarrow Table (for polars: ``polars.from_arrow``, or
+    ``polars.read_parquet(out/table)`` directly)."""
+    if table not in TABLES:
+        raise InputError(f"invalid table = {table!r}: allowed is one of {', '.join(TABLES)}")
+    path = Path(out) / table
+    if not path.is_dir():
+        raise InputError(f"invalid table = {table!r}: the run in {str(out)!r} did not record it")
+    return pq.read_table(path)
+
+
+def info(out: str | Path) -> dict[str, Any]:
+    """A summary of a run folder: scene, status and the rows of every table."""
+    out = Path(out)
+    if not (out / "scene.toml").is_file():
+        raise InputError(f"invalid run folder = {str(out)!r}: no scene.toml there; allowed is a folder made by a run")
+    scene = Scene.load(out / "scene.toml")
+    status = json.loads((out / "status.json").read_text()) if (out / "status.json").is_file() else {}
+    rows = {}
+    for name in TABLES:
+        d = out / name
+        if d.is_dir():
+            rows[name] = sum(pq.ParquetFile(p).metadata.num_rows for p in sorted(d.glob("part-*.parquet")))
+    return {"scene": scene, "status": status, "rows": rows}

@@ -1,0 +1,193 @@
+"""Run folders: Parquet tables that polars and pandas read, with their scene as metadata;
+unrequested observables not computed; SIGKILL or Ctrl-C then resume, bit for bit."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+import asm_rs
+from asm_rs import scene as S
+from asm_rs.runner import TABLES
+
+SCENE = S.Scene(
+    system=S.System(dim=2, n=64, seed=3),
+    ensemble=S.EnsembleSpec(kind="pressure", pressure=10.0),
+    prepare=S.Prepare(equilibration_strain=0.1),
+    run=S.RunSpec(strain=0.3, chunk=0.01, checkpoint_every=0.05, flush_rows=10),
+    observables=S.Observables(
+        collisions=S.Collisions(every=1, response=True, pre_state=True),
+        openings=S.Openings(),
+        timeseries=S.TimeSeries(interval=0.01),
+        snapshots=S.Snapshots(interval=0.1),
+        response_fields=S.ResponseFields(every=25),
+        velocity_correlation=S.VelocityCorrelation(origin_every=0.1, window=0.03, interval=0.005),
+    ),
+)
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "a"
+    asm_rs.run_scene(SCENE, out)
+    return out
+
+
+def read_all(out):
+    return {name: pq.read_table(out / name) for name in TABLES if (out / name).is_dir()}
+
+
+def assert_tables_identical(a, b):
+    assert a.keys() == b.keys()
+    for name in a:
+        ta, tb = a[name], b[name]
+        assert ta.schema.remove_metadata() == tb.schema.remove_metadata(), name
+        assert ta.num_rows == tb.num_rows, name
+        for col in ta.column_names:
+            x, y = ta[col].combine_chunks(), tb[col].combine_chunks()
+            if pa.types.is_floating(x.type):
+                assert np.array_equal(x.to_numpy(zero_copy_only=False).view(np.int64),
+                                      y.to_numpy(zero_copy_only=False).view(np.int64)), (name, col)
+            else:
+                assert x.to_pylist() == y.to_pylist(), (name, col)
+
+
+def test_every_table_reads_with_polars_and_pandas_and_carries_the_scene(full_run):
+    status = json.loads((full_run / "status.json").read_text())
+    assert status["state"] == "done" and status["strain"] == pytest.approx(0.3)
+    for name in TABLES:
+        parts = sorted((full_run / name).glob("part-*.parquet"))
+        assert parts, f"{name}: no part written"
+        df = pl.read_parquet(full_run / name)
+        pdf = pd.read_parquet(full_run / name)
+        assert len(df) == len(pdf) == sum(pq.ParquetFile(p).metadata.num_rows for p in parts) > 0
+        for p in parts:
+            md = pq.read_schema(p).metadata
+            assert json.loads(md[b"asm_rs.scene"]) == SCENE.to_dict()
+            assert md[b"asm_rs.version"].decode() == asm_rs.__version__
+            assert md[b"asm_rs.seed"] == b"3"
+    assert S.Scene.load(full_run / "scene.toml") == SCENE
+    info = asm_rs.info(full_run)
+    assert info["rows"]["collisions"] == len(pl.read_parquet(full_run / "collisions"))
+
+
+def test_table_contents_follow_the_model(full_run):
+    c = pl.read_parquet(full_run / "collisions")
+    assert c["collision"].to_list() == list(range(len(c)))
+    assert (c["v_coll"] < 0).all() and (c["f_coll"] > 0).all()
+    np.testing.assert_allclose(c["f_coll"], -c["omega_v"] * c["v_coll"], rtol=1e-12)
+    # the state just before a collision is at the target pressure (constant pressure)
+    np.testing.assert_allclose(c["pressure"], 10.0, rtol=1e-8)
+    np.testing.assert_allclose(c["delta_z"], 4.0 - c["z_rattler_free"], rtol=0, atol=1e-12)
+    assert (c["n_opened"] == c["f_open"].list.len()).all()
+    assert (c["z"] == 2 * c["n_contacts"] / 64).all()
+    ts = pl.read_parquet(full_run / "timeseries")
+    np.testing.assert_allclose(ts["strain"], np.arange(31) * 0.01, atol=1e-12)
+    np.testing.assert_allclose(ts["pressure"], 10.0, rtol=1e-8)
+    np.testing.assert_allclose(ts["mu"], ts["shear_stress"] / ts["pressure"], rtol=1e-12)
+    # openings and collisions together are the whole event log, ids without gaps
+    o = pl.read_parquet(full_run / "openings")
+    ids = np.sort(np.concatenate([c["id"].to_numpy(), o["id"].to_numpy()]))
+    assert np.array_equal(ids, np.arange(len(ids)))
+    # response fields: one set per 25th collision, ΔV = S_aᵀ Δf is what the table says
+    rf = pl.read_parquet(full_run / "response_forces")
+    rv = pl.read_parquet(full_run / "response_velocities")
+    ids = rf["id"].unique().sort().to_list()
+    assert ids == c.filter(pl.col("collision") % 25 == 0)["id"].to_list()
+    for ev in ids[:2]:
+        f = rf.filter(pl.col("id") == ev)
+        v = rv.filter(pl.col("id") == ev).sort("particle")
+        pos = v.select("x", "y").to_numpy()
+        L, off = v["box_length"][0], v["lees_edwards_offset"][0]
+        dv = np.zeros((64, 2))
+        for i, k, df in zip(f["i"], f["k"], f["delta_f"]):
+            d = pos[k] - pos[i]
+            ny = np.round(d[1] / L)
+            d[0] -= ny * off
+            d[1] -= ny * L
+            d[0] -= np.round(d[0] / L) * L
+            n = d / np.linalg.norm(d)
+            dv[k] += df * n
+            dv[i] -= df * n
+        np.testing.assert_allclose(v.select("dv_x", "dv_y").to_numpy(), dv, atol=1e-10 * np.abs(dv).max())
+    snaps = pl.read_parquet(full_run / "snapshots")
+    assert sorted(snaps["strain"].unique().round(9).to_list()) == [0.0, 0.1, 0.2, 0.3]
+    vc = pl.read_parquet(full_run / "velocity_correlation")
+    assert (vc.filter(pl.col("lag") == 0)["c"] == 1.0).all()
+    assert vc["lag"].max() <= 0.03 + 1e-12
+
+
+def test_unrequested_observables_are_not_computed(tmp_path):
+    lean = SCENE.with_changes(observables=S.Observables(openings=S.Openings()), run={"strain": 0.05})
+    asm_rs.run_scene(lean, tmp_path / "lean")
+    st = json.loads((tmp_path / "lean" / "status.json").read_text())["stats"]
+    assert st["collisions"] > 0
+    assert (st["responses"], st["pre_states"], st["fields"]) == (0, 0, 0)
+    assert sorted(p.name for p in (tmp_path / "lean").iterdir() if p.is_dir()) == ["openings"]
+    bare = lean.with_changes(observables=S.Observables(collisions=S.Collisions(response=False)))
+    asm_rs.run_scene(bare, tmp_path / "bare")
+    st = json.loads((tmp_path / "bare" / "status.json").read_text())["stats"]
+    assert (st["responses"], st["pre_states"]) == (0, 0)
+    cols = pl.read_parquet(tmp_path / "bare" / "collisions").columns
+    assert "v_coll" in cols and "f_coll" not in cols and "pressure" not in cols
+    rich = lean.with_changes(observables=S.Observables(collisions=S.Collisions(every=2, pre_state=True)))
+    asm_rs.run_scene(rich, tmp_path / "rich")
+    st = json.loads((tmp_path / "rich" / "status.json").read_text())["stats"]
+    rows = len(pl.read_parquet(tmp_path / "rich" / "collisions"))
+    # every 2nd collision (a grazing pair may be measured once more without being logged)
+    assert rows <= st["responses"] <= rows + 2 and rows <= st["pre_states"] <= rows + 2
+    assert st["responses"] < st["collisions"]
+
+
+def cli(*args, env=None):
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "asm_rs", *args], capture_output=True, text=True, env=e, timeout=600)
+
+
+@pytest.mark.parametrize("sig", ["KILL", "INT"])
+def test_interrupted_run_resumes_bit_for_bit(full_run, tmp_path, sig):
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(SCENE.to_toml())
+    out = tmp_path / "b"
+    r = cli("run", str(scene_file), "--out", str(out), env={"ASM_RS_TEST_SIGNAL_AT": f"{sig}:0.19"})
+    status = json.loads((out / "status.json").read_text())
+    if sig == "KILL":
+        assert r.returncode == -9
+        assert status["state"] == "running" and status["strain"] == pytest.approx(0.15)
+        # parts flushed after the last checkpoint are on disk (resume must drop them)
+        with np.load(out / "checkpoint.npz") as z:
+            parts = json.loads(str(z["meta"]))["parts"]["collisions"]
+        assert len(list((out / "collisions").glob("part-*.parquet"))) > parts
+    else:
+        assert r.returncode == 0, r.stderr
+        assert status["state"] == "interrupted" and status["strain"] == pytest.approx(0.19)
+        assert "resume" in r.stderr
+    for name in TABLES:
+        pl.read_parquet(out / name)  # what was written stays readable
+    r = cli("run", "--resume", str(out))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "status.json").read_text())["state"] == "done"
+    assert_tables_identical(read_all(full_run), read_all(out))
+    with np.load(full_run / "checkpoint.npz") as a, np.load(out / "checkpoint.npz") as b:
+        for key in ("positions", "forces", "box_length", "offset", "strain"):
+            assert np.array_equal(a[key].view(np.int64), b[key].view(np.int64)), key
+
+
+def test_cli_info_and_refusals(full_run, tmp_path):
+    r = cli("info", str(full_run))
+    assert r.returncode == 0
+    assert "state: done" in r.stdout and "collisions" in r.stdout and "p* = 10" in r.stdout
+    r = cli("run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "x"))
+    assert r.returncode == 1 and "InputError" in r.stderr and "scene path" in r.stderr
+    r = cli("run", "--resume", str(full_run), "-q")
+    assert r.returncode == 0  # a finished run is left as it is
+    (tmp_path / "s.toml").write_text(SCENE.to_toml())
+    r = cli("run", str(tmp_path / "s.toml"), "--out", str(full_run))
+    assert r.returncode == 1 and "not empty" in r.stderr
