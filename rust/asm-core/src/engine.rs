@@ -127,7 +127,7 @@ struct NeighbourList<const D: usize> {
 
 const CACHE: usize = 4;
 /// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
-const PROX_SHIFT: f64 = 1e-8;
+const PROX_SHIFT: f64 = 1e-12;
 /// Relative contact-velocity residual at which the proximal solves stop.
 const PROX_TOL: f64 = 1e-14;
 /// Proximal steps allowed per solve before the forces are declared divergent.
@@ -566,7 +566,7 @@ where
         let (net, mask) = (self.net.clone(), self.mask.clone());
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa)?;
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa).ok_or_else(|| self.unsolvable())?;
         for (m, _, _) in self.cache.drain(..) {
             self.evicted.symbolic += m.n_symbolic;
             self.evicted.numeric += m.n_numeric;
@@ -789,19 +789,31 @@ where
     }
 
     /// Exact forces and κ on a fixed active set, $N f = -(\gamma + \kappa r)$: proximal steps from
-    /// the forces `start` (κ `k0`) until the contact velocities vanish to the velocity
-    /// tolerance. Where $N$ is singular the forces along its null space keep their start values.
-    fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64) -> Result<(Vec<f64>, f64)> {
+    /// the forces `start` (κ `k0`) until the contact velocities vanish to [`PROX_TOL`]. Where
+    /// $N$ is singular the forces along its null space keep their start values; a rigid loop
+    /// that carries pressure gets κ and its force from the pressure. `None` when the steps do
+    /// not converge: the set has no solution (the strain rate loads a state of self-stress),
+    /// so a contact must open.
+    fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64) -> Option<(Vec<f64>, f64)> {
         let (mut c, mut kc) = (start.to_vec(), k0);
         for _ in 0..MAX_PROX {
             let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc);
             self.stats.prox_steps += 1;
             if Self::prox_converged(geo, mask, &c, &z, k) {
-                return Ok((z, k));
+                return Some((z, k));
             }
             (c, kc) = (z, k);
         }
-        Err(self.not_converged())
+        None
+    }
+
+    fn unsolvable(&self) -> AsmError {
+        AsmError::Numerical {
+            strain: self.strain,
+            what: "the contact network admits no forces after projection (singular N with an \
+                   inconsistent strain rate)"
+                .into(),
+        }
     }
 
     fn not_converged(&self) -> AsmError {
@@ -964,13 +976,14 @@ where
         let mut pos = std::mem::take(&mut self.pos);
         let mut du = vec![Vect::<D>::zeros(); pos.len()];
         let (net, mask) = (self.net.clone(), self.mask.clone());
-        let bx = self.bx;
-        self.project(&mut pos, bx, &net, &mask, &mut du)?;
+        let mut bx = self.bx;
+        self.project(&mut pos, &mut bx, &net, &mask, &mut du)?;
         self.pos = pos;
+        self.bx = bx;
         self.epoch += 1;
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa)?;
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa).ok_or_else(|| self.unsolvable())?;
         self.ngeo = geo;
         self.fnet = f;
         self.kappa = kappa;
@@ -979,15 +992,20 @@ where
     }
 
     /// Gauss–Newton projection of `pos` onto $h_c = 0$ for the active contacts of `net`:
-    /// $N\lambda = -h$, $R \mathrel{+}= S^\top\lambda$. Adds the moves to `du`.
-    fn project(&mut self, pos: &mut [Vect<D>], bx: LeBox, net: &[(u32, u32)], mask: &[bool], du: &mut [Vect<D>]) -> Result<()> {
+    /// $N\lambda = -h$, $R \mathrel{+}= S^\top\lambda$. Adds the moves to `du`. At constant pressure
+    /// the box dilation ε is a degree of freedom too (it changes each gap by $\varepsilon r_c$):
+    /// the minimum-norm step of both solves $(N + r r^\top / |r|^2)\lambda = -h$, so that a
+    /// rigid loop through the box, whose gaps particle moves alone cannot close, is closed by
+    /// the box.
+    fn project(&mut self, pos: &mut [Vect<D>], bx: &mut LeBox, net: &[(u32, u32)], mask: &[bool], du: &mut [Vect<D>]) -> Result<()> {
         if !mask.iter().any(|&a| a) {
             return Ok(());
         }
+        let dilates = matches!(self.ensemble, Ensemble::Pressure { .. });
         let tol = self.acc.projection_tol * self.mean_diameter;
         let mut hmax = 0.0;
         for it in 0..12 {
-            let geo = self.geometry(pos, bx, net);
+            let geo = self.geometry(pos, *bx, net);
             hmax = (0..net.len()).filter(|&c| mask[c]).fold(0.0f64, |a, c| a.max(geo.gap[c].abs()));
             if hmax <= tol {
                 return Ok(());
@@ -998,8 +1016,24 @@ where
                 self.epoch += 1;
                 self.factor(net, mask, &geo, self.epoch);
             }
-            let mut lam: Vec<f64> = (0..net.len()).map(|c| if mask[c] { -geo.gap[c] } else { 0.0 }).collect();
+            let masked = |v: &[f64], sign: f64| -> Vec<f64> { (0..net.len()).map(|c| if mask[c] { sign * v[c] } else { 0.0 }).collect() };
+            let mut lam = masked(&geo.gap, -1.0);
             self.cache[j].0.solve_in_place(&mut lam);
+            if dilates {
+                // Sherman–Morrison for the rank-one term r rᵀ/c
+                let mut w = masked(&geo.r, 1.0);
+                self.cache[j].0.solve_in_place(&mut w);
+                let dot = |a: &[f64]| -> f64 { (0..net.len()).filter(|&c| mask[c]).map(|c| geo.r[c] * a[c]).sum() };
+                let c = dot(&masked(&geo.r, 1.0));
+                let coef = dot(&lam) / (c + dot(&w));
+                lam.iter_mut().zip(&w).for_each(|(l, w)| *l -= coef * w);
+                let eps = dot(&lam) / c;
+                for p in pos.iter_mut() {
+                    *p *= 1.0 + eps;
+                }
+                bx.length *= 1.0 + eps;
+                bx.offset *= 1.0 + eps;
+            }
             for (c, &(i, k)) in net.iter().enumerate().filter(|&(c, _)| mask[c]) {
                 let n = Vect::<D>::from_column_slice(&geo.normals[c * D..c * D + D]) * lam[c];
                 pos[k as usize] += n;
@@ -1019,8 +1053,10 @@ where
 
     // ------------------------------------------------------------------ integration
 
-    /// One Heun step of size `dt` on the current network, projected onto the manifold.
-    fn integrate(&mut self, dt: f64) -> Result<Trial<D>> {
+    /// One Heun step of size `dt` on the current network, projected onto the manifold. `None`
+    /// when the network cannot be held over the step (no forces solve it, or the projection
+    /// stalls): a contact has to open within it.
+    fn integrate(&mut self, dt: f64) -> Option<Trial<D>> {
         let (net, mask) = (self.net.clone(), self.mask.clone());
         let k0 = self.kappa;
         let b0 = self.bx;
@@ -1043,14 +1079,14 @@ where
             du.push((self.vna[a] + vna_s[a]) * (0.5 * dt));
         }
         let l1 = l0 + 0.5 * dt * (k0 * l0 + k_s * l_s);
-        let bx1 = LeBox { length: l1, offset: (o0 / l0 + dt) * l1 };
-        self.project(&mut pos1, bx1, &net, &mask, &mut du)?;
+        let mut bx1 = LeBox { length: l1, offset: (o0 / l0 + dt) * l1 };
+        self.project(&mut pos1, &mut bx1, &net, &mask, &mut du).ok()?;
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &net);
         let j = self.factor(&net, &mask, &geo1, self.epoch);
         let (f1, k1) = self.forces_on(j, &geo1, &mask, bx1.length.powi(D as i32), &f_s, k_s)?;
         let vna1 = self.vna_of(&net, &geo1.normals, &f1);
-        Ok(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du })
+        Some(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du })
     }
 
     fn is_contact(&self, p: (u32, u32)) -> bool {
@@ -1138,6 +1174,13 @@ where
                 break;
             }
         }
+        // the projection's dilations leave L within round-off of the target: land on it
+        let scale = l_target / self.bx.length;
+        for p in &mut self.pos {
+            *p *= scale;
+        }
+        self.bx.length = l_target;
+        self.bx.offset *= scale;
         Ok(())
     }
 
@@ -1202,7 +1245,17 @@ where
         let mut tries = 0;
         let mut shortened_by = vec![false; self.net.len()];
         let trial = loop {
-            let trial = self.integrate(dt)?;
+            let Some(trial) = self.integrate(dt) else {
+                if dt <= dt_floor {
+                    return Err(AsmError::Numerical {
+                        strain: self.strain,
+                        what: "the contact network admits no solution even over the smallest step".into(),
+                    });
+                }
+                self.stats.rejected_steps += 1;
+                dt = (0.5 * dt).max(dt_floor);
+                continue;
+            };
             let mut t_est = f64::INFINITY;
             for (c, &f1) in trial.forces.iter().enumerate() {
                 if self.mask[c] && f1 < -ftol {
