@@ -13,11 +13,14 @@ import dense
 
 N = 256
 
+# (dim, p*, strain, sampling step, equilibration strain). At p = 1000 a unit of strain holds
+# ~1e5 collisions (3D, N = 256), which this engine resolves at ~80/s on one core, so the
+# p = 1000 runs are short: about 2.5k (3D) and 10k (2D) collisions after the preparation.
 RUNS = [
-    pytest.param(2, 10.0, 2.0, 0.1, id="2d-p10"),
-    pytest.param(3, 10.0, 0.5, 0.1, id="3d-p10", marks=pytest.mark.slow),
-    pytest.param(2, 1000.0, 1.0, 0.05, id="2d-p1000", marks=pytest.mark.slow),
-    pytest.param(3, 1000.0, 0.2, 0.05, id="3d-p1000", marks=pytest.mark.slow),
+    pytest.param(2, 10.0, 2.0, 0.1, 0.2, id="2d-p10"),
+    pytest.param(3, 10.0, 0.5, 0.1, 0.2, id="3d-p10", marks=pytest.mark.slow),
+    pytest.param(2, 1000.0, 0.3, 0.05, 0.05, id="2d-p1000", marks=pytest.mark.slow),
+    pytest.param(3, 1000.0, 0.04, 0.01, 0.01, id="3d-p1000", marks=pytest.mark.slow),
 ]
 
 
@@ -60,9 +63,9 @@ def check_events(ev, n, strain0, strain1):
             assert e["n_opened"] is not None and e["n_opened"] >= 0
 
 
-@pytest.mark.parametrize("dim, p_target, strain, step", RUNS)
-def test_run_invariants(dim, p_target, strain, step):
-    sim = asm_rs.Simulation.prepare(dim=dim, n=N, pressure=p_target, seed=31, equilibration_strain=0.2)
+@pytest.mark.parametrize("dim, p_target, strain, step, equilibration", RUNS)
+def test_run_invariants(dim, p_target, strain, step, equilibration):
+    sim = asm_rs.Simulation.prepare(dim=dim, n=N, pressure=p_target, seed=31, equilibration_strain=equilibration)
     n_before = sim.events().num_rows
     strain0 = sim.strain
     assert sim.target_pressure == p_target
