@@ -5,6 +5,8 @@ Strain budgets are set by the engine's speed on a 2-core machine (3D at
 p = 1000 is dominated by prepare()); the slow ones carry the ``slow`` marker.
 """
 
+import os
+
 import numpy as np
 import pytest
 
@@ -16,12 +18,16 @@ N = 256
 # (dim, p*, strain, sampling step, equilibration strain). At p = 1000 a unit of strain holds
 # ~1e5 collisions (3D, N = 256), which this engine resolves at ~80/s on one core, so the
 # p = 1000 runs are short: about 2.5k (3D) and 10k (2D) collisions after the preparation.
+# ASM_RS_LONG_RUNS=1 runs every case for 3 strain units instead (hours in 3D at p = 1000).
+LONG = os.environ.get("ASM_RS_LONG_RUNS") == "1"
 RUNS = [
     pytest.param(2, 10.0, 2.0, 0.1, 0.2, id="2d-p10"),
     pytest.param(3, 10.0, 0.5, 0.1, 0.2, id="3d-p10", marks=pytest.mark.slow),
     pytest.param(2, 1000.0, 0.3, 0.05, 0.05, id="2d-p1000", marks=pytest.mark.slow),
     pytest.param(3, 1000.0, 0.04, 0.01, 0.01, id="3d-p1000", marks=pytest.mark.slow),
 ]
+if LONG:
+    RUNS = [pytest.param(*p.values[:2], 3.0, 0.1, 0.2, id=p.id, marks=p.marks) for p in RUNS]
 
 
 def check_state(s):

@@ -1,9 +1,9 @@
 //! Prepares a state and shears it, printing the preparation time and collisions per second.
-//! `cargo run --release -p asm-core --example throughput -- DIM N P STRAIN [SEED]`
+//! `cargo run --release -p asm-core --example throughput -- DIM N P STRAIN [SEED] [MAX_COMPRESSION_RATE]`
 use asm_core::{prepare, PrepareParams, Sizes, Simulation, Target};
 use std::time::Instant;
 
-fn go<const D: usize>(n: usize, p: f64, strain: f64, seed: u64)
+fn go<const D: usize>(n: usize, p: f64, strain: f64, seed: u64, rate: f64)
 where
     asm_core::Dim<D>: asm_core::BroadPhase,
 {
@@ -13,6 +13,7 @@ where
         target: Target::Pressure(p),
         seed,
         equilibration_strain: 0.0,
+        max_compression_rate: rate,
         ..PrepareParams::default()
     };
     let t0 = Instant::now();
@@ -45,9 +46,10 @@ fn main() {
     let p: f64 = a.get(3).map_or(100.0, |s| s.parse().unwrap());
     let strain: f64 = a.get(4).map_or(0.1, |s| s.parse().unwrap());
     let seed: u64 = a.get(5).map_or(1, |s| s.parse().unwrap());
+    let rate: f64 = a.get(6).map_or(PrepareParams::default().max_compression_rate, |s| s.parse().unwrap());
     match dim {
-        2 => go::<2>(n, p, strain, seed),
-        3 => go::<3>(n, p, strain, seed),
+        2 => go::<2>(n, p, strain, seed, rate),
+        3 => go::<3>(n, p, strain, seed, rate),
         _ => panic!("DIM must be 2 or 3"),
     }
 }
