@@ -17,7 +17,7 @@ class _Simulation:
         ensemble: str,
         pressure: float | None,
         max_compression_rate: float,
-        accuracy: dict[str, float] | None = None,
+        accuracy: dict[str, object] | None = None,
     ) -> _Simulation: ...
     @staticmethod
     def prepare(
@@ -30,7 +30,7 @@ class _Simulation:
         seed: int,
         max_compression_rate: float,
         equilibration_strain: float,
-        accuracy: dict[str, float] | None = None,
+        accuracy: dict[str, object] | None = None,
     ) -> _Simulation: ...
     def run(self, strain: float) -> None: ...
     dim: int
@@ -52,7 +52,7 @@ class _Simulation:
     ensemble: str
     target_pressure: float | None
     max_compression_rate: float | None
-    def accuracy(self) -> dict[str, float]: ...
+    def accuracy(self) -> dict[str, object]: ...
     def constraint_triplets(
         self,
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]: ...

@@ -19,6 +19,16 @@ Ensemble = Literal["volume", "pressure"]
 Sizes = Literal["monodisperse", "bidisperse", "polydisperse"]
 
 
+Solver = Literal["refactor", "reuse", "pcg"]
+
+
+def _accuracy(accuracy: Accuracy | None, solver: Solver | None) -> dict[str, object]:
+    acc: dict[str, object] = dict(accuracy or {})
+    if solver is not None:
+        acc["solver"] = solver
+    return acc
+
+
 class Accuracy(TypedDict, total=False):
     """Accuracy knobs (units: strain and mean diameters); defaults in the README."""
 
@@ -28,6 +38,7 @@ class Accuracy(TypedDict, total=False):
     force_tol: float
     projection_tol: float
     skin: float
+    solver: Solver
 
 
 EVENT_SCHEMA = pa.schema(
@@ -95,11 +106,14 @@ class Simulation:
         pressure: float | None = None,
         max_compression_rate: float = 0.1,
         accuracy: Accuracy | None = None,
+        solver: Solver | None = None,
     ) -> Simulation:
         """An explicit configuration: ``positions`` (N, D) float64 with D = 2 or 3, ``radii``
         (N,), a periodic box of side ``box_length`` with Lees–Edwards offset (the image one box
         up in y sits at x + offset). Touching pairs (|gap| ≤ 1e-9 diameters) start in contact.
-        ``ensemble="pressure"`` needs ``pressure`` (the target p*)."""
+        ``ensemble="pressure"`` needs ``pressure`` (the target p*). ``solver`` (or
+        ``accuracy["solver"]``) picks how the solves with N are done: ``"pcg"`` (default),
+        ``"reuse"`` or ``"refactor"`` (see the README)."""
         pos = _float_array(positions, "positions", 2)
         if pos.shape[1] not in (2, 3):
             raise InputError(f"invalid positions shape = {pos.shape}: allowed is (N, 2) or (N, 3)")
@@ -113,7 +127,7 @@ class Simulation:
         p = None if pressure is None else _finite_number(pressure, "pressure")
         rate = _finite_number(max_compression_rate, "max_compression_rate")
         return cls(
-            _asm_rs._Simulation.from_state(pos, rad, box, off, ensemble, p, rate, dict(accuracy or {}))
+            _asm_rs._Simulation.from_state(pos, rad, box, off, ensemble, p, rate, _accuracy(accuracy, solver))
         )
 
     @classmethod
@@ -130,6 +144,7 @@ class Simulation:
         max_compression_rate: float = 0.1,
         equilibration_strain: float = 1.0,
         accuracy: Accuracy | None = None,
+        solver: Solver | None = None,
     ) -> Simulation:
         """A sheared steady state prepared from a seeded random dilute start: compressed under
         shear at a bounded rate to ``pressure`` (the run then stays at constant pressure) or
@@ -154,7 +169,7 @@ class Simulation:
                 int(seed),
                 _finite_number(max_compression_rate, "max_compression_rate"),
                 _finite_number(equilibration_strain, "equilibration_strain"),
-                dict(accuracy or {}),
+                _accuracy(accuracy, solver),
             )
         )
 

@@ -142,6 +142,7 @@ class AccuracySpec:
     force_tol: float = 1e-9
     projection_tol: float = 1e-13
     skin: float = 0.3
+    solver: Literal["refactor", "reuse", "pcg"] = "pcg"
 
     _checks = {
         "max_step": (_positive, "a finite number > 0"),

@@ -13,7 +13,8 @@ use crate::broadphase::{min_image, BroadPhase, Dim, LeBox};
 use crate::error::{AsmError, Result};
 use crate::observe::{rattlers, Fields, Observe, PreState};
 use crate::params::{Accuracy, Ensemble};
-use crate::solver::NMatrix;
+use crate::record::Configuration;
+use crate::solver::{Factors, NMatrix, SolveCounts, SolverPolicy, PCG_TOL};
 
 /// A D-vector.
 pub type Vect<const D: usize> = SVector<f64, D>;
@@ -81,6 +82,8 @@ pub struct Stats {
     pub numeric: u64,
     /// Pairs of triangular solves with a factor of N.
     pub solves: u64,
+    /// Conjugate-gradient iterations (solver policy `Pcg`).
+    pub pcg_iterations: u64,
     /// Proximal steps of the force solves (each one or two solves).
     pub prox_steps: u64,
     /// Linear responses computed at collisions.
@@ -104,6 +107,16 @@ struct Geometry {
     gap: Vec<f64>,
 }
 
+/// What one trial step gave.
+enum Attempt<const D: usize> {
+    /// The end of the step.
+    Done(Trial<D>),
+    /// A crossing at this time inside the step, seen at the predictor.
+    Early(f64),
+    /// The network has no solution over the step.
+    Unsolvable,
+}
+
 /// A candidate end of step.
 struct Trial<const D: usize> {
     pos: Vec<Vect<D>>,
@@ -125,7 +138,6 @@ struct NeighbourList<const D: usize> {
     valid: bool,
 }
 
-const CACHE: usize = 4;
 /// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
 const PROX_SHIFT: f64 = 1e-12;
 /// Relative contact-velocity residual at which the proximal solves stop.
@@ -154,11 +166,14 @@ pub struct Simulation<const D: usize> {
     forces: Vec<f64>,
     kappa: f64,
     vna: Vec<Vect<D>>,
-    /// Factors of N: (factor, epoch of the positions it was computed at, mask).
-    cache: Vec<(NMatrix, u64, Vec<bool>)>,
-    evicted: Stats,
+    /// Matrices and factors of N.
+    lin: Factors,
     epoch: u64,
     nlist: NeighbourList<D>,
+    /// The free pairs (gap, radial velocity) at the start of the last accepted step and its
+    /// length, when no event ended it (the velocities are then smooth across it): the
+    /// collision times of the next step are extrapolated from both ends.
+    approach: Option<(f64, Vec<(u32, u32, f64, f64)>)>,
     events: Vec<Event>,
     /// Events and collisions logged since construction or [`Simulation::reset_log`].
     n_events: u64,
@@ -337,9 +352,9 @@ where
             forces: Vec::new(),
             kappa: 0.0,
             vna: vec![Vect::<D>::zeros(); n],
-            cache: Vec::new(),
-            evicted: Stats::default(),
+            lin: Factors::new(accuracy.solver),
             epoch: 0,
+            approach: None,
             nlist: NeighbourList {
                 pairs: Vec::new(),
                 u: vec![Vect::<D>::zeros(); n],
@@ -553,7 +568,12 @@ where
         sim.n_events = s.n_events;
         sim.n_collisions = s.n_collisions;
         sim.stats = s.stats;
-        sim.evicted = Stats { symbolic: s.stats.symbolic, numeric: s.stats.numeric, solves: s.stats.solves, ..Stats::default() };
+        sim.lin.counts = SolveCounts {
+            symbolic: s.stats.symbolic,
+            numeric: s.stats.numeric,
+            solves: s.stats.solves,
+            pcg_iterations: s.stats.pcg_iterations,
+        };
         sim.commit();
         Ok(sim)
     }
@@ -567,30 +587,24 @@ where
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
         let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa).ok_or_else(|| self.unsolvable())?;
-        for (m, _, _) in self.cache.drain(..) {
-            self.evicted.symbolic += m.n_symbolic;
-            self.evicted.numeric += m.n_numeric;
-            self.evicted.solves += m.n_solves;
-        }
+        self.lin.clear();
         self.ngeo = geo;
         self.fnet = f;
         self.kappa = kappa;
         self.commit();
         self.nlist.valid = false;
+        self.approach = None;
         Ok(())
     }
+    /// The configuration (positions, radii, box, strain).
+    pub fn configuration(&self) -> Configuration<D> {
+        Configuration { positions: self.positions(), radii: self.radii.clone(), box_length: self.bx.length, offset: self.bx.offset, strain: self.strain }
+    }
+
     /// Work counters.
     pub fn stats(&self) -> Stats {
-        let mut s = self.stats;
-        s.symbolic = self.evicted.symbolic;
-        s.numeric = self.evicted.numeric;
-        s.solves = self.evicted.solves;
-        for (m, _, _) in &self.cache {
-            s.symbolic += m.n_symbolic;
-            s.numeric += m.n_numeric;
-            s.solves += m.n_solves;
-        }
-        s
+        let c = self.lin.counts;
+        Stats { symbolic: c.symbolic, numeric: c.numeric, solves: c.solves, pcg_iterations: c.pcg_iterations, ..self.stats }
     }
     /// Gaps of the current contacts (≈ 0 up to the projection tolerance).
     pub fn contact_gaps(&self) -> &[f64] {
@@ -706,33 +720,10 @@ where
 
     // ------------------------------------------------------------------ linear algebra
 
-    /// Index of the cached symbolic factor of N for the pattern `pairs`, creating it if needed.
-    fn nmat(&mut self, pairs: &[(u32, u32)]) -> usize {
-        if let Some(j) = self.cache.iter().position(|(m, _, _)| m.pairs() == pairs) {
-            return j;
-        }
-        if self.cache.len() == CACHE {
-            let (m, _, _) = self.cache.remove(0);
-            self.evicted.symbolic += m.n_symbolic;
-            self.evicted.numeric += m.n_numeric;
-            self.evicted.solves += m.n_solves;
-        }
-        self.cache.push((NMatrix::new(pairs, self.pos.len()), u64::MAX, Vec::new()));
-        self.cache.len() - 1
-    }
-
-    /// Factor of N for the pattern `pairs` with contacts `mask` active, at the geometry `geo`
-    /// (numeric factorisation unless already done for this epoch of positions and this mask).
+    /// Handle of the matrix $N + \rho I$ of the pattern `pairs` with contacts `mask` active, at
+    /// the geometry `geo` of the positions of `epoch`.
     fn factor(&mut self, pairs: &[(u32, u32)], mask: &[bool], geo: &Geometry, epoch: u64) -> usize {
-        let j = self.nmat(pairs);
-        let e = &mut self.cache[j];
-        if e.1 != epoch || e.2 != mask {
-            e.0.factor(&geo.normals, D, mask, PROX_SHIFT);
-            e.1 = epoch;
-            e.2.clear();
-            e.2.extend_from_slice(mask);
-        }
-        j
+        self.lin.matrix(pairs, mask, &geo.normals, D, epoch, PROX_SHIFT, self.pos.len())
     }
 
     /// One proximal step on the active contacts of a pattern, with factor `j` of $N + \rho I$:
@@ -743,7 +734,6 @@ where
     /// scales with the residual at the centre and not with $1/\rho$ (a singular $N$).
     fn prox_step(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, c: &[f64], kc: f64) -> (Vec<f64>, f64) {
         let m = geo.r.len();
-        let nm = &mut self.cache[j].0;
         let pressure = match self.ensemble {
             Ensemble::Volume => None,
             Ensemble::Pressure { target, max_compression_rate } => Some((target, max_compression_rate)),
@@ -754,17 +744,17 @@ where
         let kc = if pressure.is_some() { kc } else { 0.0 };
         let cm: Vec<f64> = (0..m).map(|x| if mask[x] { c[x] } else { 0.0 }).collect();
         let mut nc = vec![0.0; m];
-        nm.mul(&cm, &mut nc);
+        self.lin.mul(j, &cm, &mut nc);
         let mut u: Vec<f64> = (0..m)
             .map(|x| if mask[x] { -geo.gamma[x] - kc * geo.r[x] - nc[x] } else { 0.0 })
             .collect();
-        nm.solve_in_place(&mut u);
+        self.lin.solve(j, &mut u, PCG_TOL);
         let Some((target, kmax)) = pressure else {
             let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] } else { 0.0 }).collect();
             return (z, 0.0);
         };
-        let mut w: Vec<f64> = (0..m).map(|x| if mask[x] { geo.r[x] } else { 0.0 }).collect();
-        nm.solve_in_place(&mut w);
+        let rm: Vec<f64> = (0..m).map(|x| if mask[x] { geo.r[x] } else { 0.0 }).collect();
+        let w = self.lin.solve_r(j, &rm, PCG_TOL);
         let dot = |a: &[f64]| -> f64 { (0..m).filter(|&x| mask[x]).map(|x| geo.r[x] * a[x]).sum() };
         let mut dk = (dot(&cm) + dot(&u) - target * D as f64 * volume) / dot(&w);
         let mut kappa = kc + dk;
@@ -776,13 +766,16 @@ where
         (z, kappa)
     }
 
-    /// Whether a proximal step from `c` to `z` (κ `kappa`) has converged: its contact-velocity
-    /// residual $|N z + \gamma + \kappa r| = \rho |c - z|$ on the active set is at round-off
-    /// relative to the terms of that sum.
-    fn prox_converged(geo: &Geometry, mask: &[bool], c: &[f64], z: &[f64], kappa: f64) -> bool {
+    /// Whether forces `z` (κ `kappa`) on the active set of matrix `j` solve its equations: the
+    /// true contact-velocity residual $|N z + \gamma + \kappa r|$ is at round-off relative to
+    /// the terms of that sum. (For an exact proximal step from `c` it is $\rho |c - z|$; the true
+    /// residual also counts the error of an iterative solve.)
+    fn prox_converged(&self, j: usize, geo: &Geometry, mask: &[bool], z: &[f64], kappa: f64) -> bool {
+        let mut nz = vec![0.0; z.len()];
+        self.lin.mul(j, z, &mut nz);
         let (mut res, mut scale) = (0.0f64, 0.0f64);
         for x in (0..z.len()).filter(|&x| mask[x]) {
-            res = res.max(PROX_SHIFT * (c[x] - z[x]).abs());
+            res = res.max((nz[x] + geo.gamma[x] + kappa * geo.r[x]).abs());
             scale = scale.max(geo.gamma[x].abs() + (kappa * geo.r[x]).abs() + 4.0 * z[x].abs());
         }
         res <= PROX_TOL * scale
@@ -799,7 +792,7 @@ where
         for _ in 0..MAX_PROX {
             let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc);
             self.stats.prox_steps += 1;
-            if Self::prox_converged(geo, mask, &c, &z, k) {
+            if self.prox_converged(j, geo, mask, &z, k) {
                 return Some((z, k));
             }
             (c, kc) = (z, k);
@@ -826,25 +819,43 @@ where
         }
     }
 
-    /// $N^{-1} b$ with factor `j` of $N + \rho I$ (all contacts active), by iterative refinement
-    /// until the residual stops decreasing. Along a null direction of $N$ (the new contact
-    /// closes a state of self-stress) the response is large, of order $1/\rho$, not infinite.
-    fn solve_refined(&mut self, j: usize, b: &[f64]) -> Vec<f64> {
-        let nm = &mut self.cache[j].0;
+    /// $N^{-1} b$ for all the contacts `pairs` at the geometry `geo` (on a matrix of its own,
+    /// so that the trajectory does not depend on whether it is computed), by iterative
+    /// refinement on $N + \rho I$ until the residual stops decreasing. Along a null direction
+    /// of $N$ (the new contact closes a state of self-stress) the response is large, of order
+    /// $1/\rho$, not infinite.
+    fn solve_refined(&mut self, pairs: &[(u32, u32)], geo: &Geometry, b: &[f64]) -> Vec<f64> {
         let m = b.len();
+        let all = vec![true; m];
+        // a direct policy's factor depends on the matrix alone, so the LCP that follows may
+        // share it; an iterative policy's state depends on its history, so it solves aside
+        let (mut aside, j) = if self.lin.policy() == SolverPolicy::Pcg {
+            let mut a = NMatrix::new(pairs, self.pos.len());
+            a.assemble(&geo.normals, D, &all, PROX_SHIFT);
+            (Some(a), usize::MAX)
+        } else {
+            (None, self.factor(pairs, &all, geo, self.epoch))
+        };
+        let solve = |lin: &mut Factors, aside: &mut Option<NMatrix>, x: &mut [f64]| match aside {
+            Some(a) => lin.solve_aside(a, x, PCG_TOL),
+            None => lin.solve(j, x, PCG_TOL),
+        };
         let mut x = b.to_vec();
-        nm.solve_in_place(&mut x);
+        solve(&mut self.lin, &mut aside, &mut x);
         let mut r = vec![0.0; m];
         let mut last = f64::INFINITY;
         for _ in 0..MAX_PROX {
-            nm.mul(&x, &mut r);
+            match &aside {
+                Some(a) => a.mul(&x, &mut r),
+                None => self.lin.mul(j, &x, &mut r),
+            }
             r.iter_mut().zip(b).for_each(|(r, b)| *r = b - *r);
             let res = r.iter().fold(0.0f64, |a, v| a.max(v.abs()));
             if res <= 1e-15 || res > 0.5 * last {
                 break;
             }
             last = res;
-            nm.solve_in_place(&mut r);
+            solve(&mut self.lin, &mut aside, &mut r);
             x.iter_mut().zip(&r).for_each(|(x, d)| *x += d);
         }
         x
@@ -860,7 +871,8 @@ where
         let mut kc = self.kappa;
         for _ in 0..MAX_PROX {
             let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc)?;
-            if Self::prox_converged(geo, active, &centre, f, kappa) {
+            let j = self.factor(cand, active, geo, self.epoch);
+            if self.prox_converged(j, geo, active, f, kappa) {
                 return Ok(kappa);
             }
             centre.copy_from_slice(f);
@@ -1010,19 +1022,33 @@ where
             if hmax <= tol {
                 return Ok(());
             }
-            // the first iteration reuses the last factor (a nearby Jacobian), later ones refactor
-            let j = self.nmat(net);
-            if it > 0 || self.cache[j].2 != mask {
-                self.epoch += 1;
-                self.factor(net, mask, &geo, self.epoch);
-            }
             let masked = |v: &[f64], sign: f64| -> Vec<f64> { (0..net.len()).map(|c| if mask[c] { sign * v[c] } else { 0.0 }).collect() };
             let mut lam = masked(&geo.gap, -1.0);
-            self.cache[j].0.solve_in_place(&mut lam);
+            // the first iteration reuses the last factor of this network (a nearby Jacobian)
+            // if there is one; later ones solve with N at the current positions
+            let found = if it == 0 { self.lin.find(net, mask) } else { None };
+            let stale = found.is_some();
+            let j = match found {
+                Some(j) => j,
+                None => {
+                    self.epoch += 1;
+                    self.factor(net, mask, &geo, self.epoch)
+                }
+            };
+            let mut w = masked(&geo.r, 1.0);
+            if stale {
+                self.lin.solve_stale(j, &mut lam);
+                if dilates {
+                    self.lin.solve_stale(j, &mut w);
+                }
+            } else {
+                self.lin.solve(j, &mut lam, PCG_TOL);
+                if dilates {
+                    w = self.lin.solve_r(j, &w, PCG_TOL);
+                }
+            }
             if dilates {
                 // Sherman–Morrison for the rank-one term r rᵀ/c
-                let mut w = masked(&geo.r, 1.0);
-                self.cache[j].0.solve_in_place(&mut w);
                 let dot = |a: &[f64]| -> f64 { (0..net.len()).filter(|&c| mask[c]).map(|c| geo.r[c] * a[c]).sum() };
                 let c = dot(&masked(&geo.r, 1.0));
                 let coef = dot(&lam) / (c + dot(&w));
@@ -1053,10 +1079,41 @@ where
 
     // ------------------------------------------------------------------ integration
 
-    /// One Heun step of size `dt` on the current network, projected onto the manifold. `None`
-    /// when the network cannot be held over the step (no forces solve it, or the projection
-    /// stalls): a contact has to open within it.
-    fn integrate(&mut self, dt: f64) -> Option<Trial<D>> {
+    /// The earliest crossing inside a step of length `dt` that ends at `pos`, `bx` with forces
+    /// `f` and non-affine velocities `vna`: a contact force below −`ftol` (its zero, linearly
+    /// from the start) or a free pair of `free0` (gap and rate at the start) overlapping
+    /// beyond `eh` (the cubic through both ends). ∞ when there is none. Marks the contacts
+    /// whose force crossed in `crossed`.
+    #[allow(clippy::too_many_arguments)]
+    fn first_crossing(&self, free0: &[(u32, u32, f64, f64)], f: &[f64], pos: &[Vect<D>], bx: LeBox, vna: &[Vect<D>], kappa: f64, dt: f64, ftol: f64, eh: f64, crossed: &mut [bool]) -> f64 {
+        let mut t_est = f64::INFINITY;
+        for (c, &f1) in f.iter().enumerate() {
+            if self.mask[c] && f1 < -ftol {
+                crossed[c] = true;
+                let f0 = self.fnet[c];
+                t_est = t_est.min(if f0 > f1 { dt * f0 / (f0 - f1) } else { 0.5 * dt });
+            }
+        }
+        for &(i, k, h0, hd0) in free0 {
+            let d = Self::separation(pos, bx, i, k);
+            let h1 = d.norm() - self.radii[i as usize] - self.radii[k as usize];
+            if h1 < -eh && h1 < h0 {
+                let hd1 = self.radial_velocity(&d, vna, kappa, i, k);
+                // aim inside the tolerance band, below any round-off overlap already there
+                let level = 0.5 * (h0.min(0.0) - eh);
+                t_est = t_est.min(hermite_first_root(h0, hd0, h1, hd1, dt, level));
+            }
+        }
+        t_est
+    }
+
+    /// One Heun step of size `dt` on the current network, projected onto the manifold.
+    /// [`Attempt::Early`] when the Euler predictor already shows a crossing well inside the
+    /// step (see [`Simulation::first_crossing`]; the corrector is then skipped), and
+    /// [`Attempt::Unsolvable`] when the network cannot be held over the step (no forces solve
+    /// it, or the projection stalls): a contact has to open within it.
+    /// Without `early` the step is always completed.
+    fn integrate(&mut self, dt: f64, early: bool, free0: &[(u32, u32, f64, f64)], ftol: f64, eh: f64, crossed: &mut [bool]) -> Attempt<D> {
         let (net, mask) = (self.net.clone(), self.mask.clone());
         let k0 = self.kappa;
         let b0 = self.bx;
@@ -1069,8 +1126,16 @@ where
         self.epoch += 1;
         let geo_s = self.geometry(&pos_s, bx_s, &net);
         let j = self.factor(&net, &mask, &geo_s, self.epoch);
-        let (f_s, k_s) = self.forces_on(j, &geo_s, &mask, bx_s.length.powi(D as i32), &self.fnet.clone(), k0)?;
+        let Some((f_s, k_s)) = self.forces_on(j, &geo_s, &mask, bx_s.length.powi(D as i32), &self.fnet.clone(), k0) else {
+            return Attempt::Unsolvable;
+        };
         let vna_s = self.vna_of(&net, &geo_s.normals, &f_s);
+        if early {
+            let t = self.first_crossing(free0, &f_s, &pos_s, bx_s, &vna_s, k_s, dt, ftol, eh, crossed);
+            if t < 0.9 * dt {
+                return Attempt::Early(t);
+            }
+        }
         let mut pos1 = Vec::with_capacity(self.pos.len());
         let mut du = Vec::with_capacity(self.pos.len());
         for a in 0..self.pos.len() {
@@ -1080,13 +1145,17 @@ where
         }
         let l1 = l0 + 0.5 * dt * (k0 * l0 + k_s * l_s);
         let mut bx1 = LeBox { length: l1, offset: (o0 / l0 + dt) * l1 };
-        self.project(&mut pos1, &mut bx1, &net, &mask, &mut du).ok()?;
+        if self.project(&mut pos1, &mut bx1, &net, &mask, &mut du).is_err() {
+            return Attempt::Unsolvable;
+        }
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &net);
         let j = self.factor(&net, &mask, &geo1, self.epoch);
-        let (f1, k1) = self.forces_on(j, &geo1, &mask, bx1.length.powi(D as i32), &f_s, k_s)?;
+        let Some((f1, k1)) = self.forces_on(j, &geo1, &mask, bx1.length.powi(D as i32), &f_s, k_s) else {
+            return Attempt::Unsolvable;
+        };
         let vna1 = self.vna_of(&net, &geo1.normals, &f1);
-        Some(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du })
+        Attempt::Done(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du })
     }
 
     fn is_contact(&self, p: (u32, u32)) -> bool {
@@ -1120,6 +1189,16 @@ where
         let amax = self.radii.iter().cloned().fold(0.0, f64::max);
         let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
         0.9 * self.acc.skin * self.mean_diameter - (2.0 * umax + self.nlist.affine * r_cut)
+    }
+
+    /// Advances until one more collision has been resolved, or by at most `max_strain`.
+    /// Returns whether a collision happened.
+    pub fn next_collision(&mut self, max_strain: f64) -> Result<bool> {
+        let (c0, end) = (self.stats.collisions, self.strain + max_strain);
+        while self.stats.collisions == c0 && self.strain < end {
+            self.step(end - self.strain)?;
+        }
+        Ok(self.stats.collisions > c0)
     }
 
     /// Advances by `strain` (≥ 0), resolving every event on the way.
@@ -1232,12 +1311,14 @@ where
         if vmax > 0.0 {
             dt = dt.min(self.acc.max_displacement * self.mean_diameter / vmax);
         }
-        dt = dt
-            .min(0.5 * self.skin_budget() / (3.0 * vmax + (1.0 + self.kappa.abs() + kmax) * r_cut));
-        for &(_, _, h, hd) in &free0 {
-            if hd < 0.0 {
-                dt = dt.min(h / -hd);
-            }
+        dt = dt.min(0.5 * self.skin_budget() / (3.0 * vmax + (1.0 + self.kappa.abs() + kmax) * r_cut));
+        let prev = self.approach.take();
+        for &(i, k, h, hd) in &free0 {
+            let before = prev.as_ref().and_then(|(t, list)| {
+                let x = list.binary_search_by(|e| (e.0, e.1).cmp(&(i, k))).ok()?;
+                Some((list[x].2, list[x].3, *t))
+            });
+            dt = dt.min(predicted_contact(h, hd, before, -0.5 * eh));
         }
         let dt_floor = 1e-15 * (1.0 + self.strain.abs());
         dt = dt.max(dt_floor);
@@ -1245,44 +1326,28 @@ where
         let mut tries = 0;
         let mut shortened_by = vec![false; self.net.len()];
         let trial = loop {
-            let Some(trial) = self.integrate(dt) else {
-                if dt <= dt_floor {
-                    return Err(AsmError::Numerical {
-                        strain: self.strain,
-                        what: "the contact network admits no solution even over the smallest step".into(),
-                    });
+            let (t_est, trial) = match self.integrate(dt, dt > dt_floor, &free0, ftol, eh, &mut shortened_by) {
+                Attempt::Unsolvable => {
+                    if dt <= dt_floor {
+                        return Err(AsmError::Numerical {
+                            strain: self.strain,
+                            what: "the contact network admits no solution even over the smallest step".into(),
+                        });
+                    }
+                    self.stats.rejected_steps += 1;
+                    dt = (0.5 * dt).max(dt_floor);
+                    continue;
                 }
-                self.stats.rejected_steps += 1;
-                dt = (0.5 * dt).max(dt_floor);
-                continue;
+                Attempt::Early(t) => (t, None),
+                Attempt::Done(trial) => {
+                    let t = self.first_crossing(&free0, &trial.forces, &trial.pos, trial.bx, &trial.vna, trial.kappa, dt, ftol, eh, &mut shortened_by);
+                    if t == f64::INFINITY {
+                        break trial;
+                    }
+                    (t, Some(trial))
+                }
             };
-            let mut t_est = f64::INFINITY;
-            for (c, &f1) in trial.forces.iter().enumerate() {
-                if self.mask[c] && f1 < -ftol {
-                    shortened_by[c] = true;
-                    let f0 = self.fnet[c];
-                    let t = if f0 > f1 {
-                        dt * f0 / (f0 - f1)
-                    } else {
-                        0.5 * dt
-                    };
-                    t_est = t_est.min(t);
-                }
-            }
-            for &(i, k, h0, hd0) in &free0 {
-                let d = Self::separation(&trial.pos, trial.bx, i, k);
-                let h1 = d.norm() - self.radii[i as usize] - self.radii[k as usize];
-                if h1 < -eh && h1 < h0 {
-                    let hd1 = self.radial_velocity(&d, &trial.vna, trial.kappa, i, k);
-                    // aim inside the tolerance band, below any round-off overlap already there
-                    let level = 0.5 * (h0.min(0.0) - eh);
-                    t_est = t_est.min(hermite_first_root(h0, hd0, h1, hd1, dt, level));
-                }
-            }
-            if t_est == f64::INFINITY {
-                break trial;
-            }
-            if dt <= dt_floor {
+            if let (true, Some(trial)) = (dt <= dt_floor, trial) {
                 // the violation is already there at the smallest step: a discontinuity of the
                 // solve (e.g. a singular N), not a crossing to locate; the events at this
                 // state resolve it (negative forces open, overlapping approaching pairs collide)
@@ -1320,6 +1385,9 @@ where
         self.stats.steps += 1;
         self.wrap_all();
         let free1 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
+        if opening.is_empty() && !self.has_collision(&free1) {
+            self.approach = Some((dt, free0));
+        }
         if !opening.is_empty() || self.has_collision(&free1) {
             self.resolve_events(&opening)?;
         }
@@ -1433,10 +1501,9 @@ where
         if Observe::due(self.observe.response_every, index) || want_fields {
             // linear response on the network with every old contact kept (DESIGN §2)
             let geo = self.geometry(&self.pos, self.bx, &cand);
-            let j = self.factor(&cand, &all, &geo, self.epoch);
             let mut e = vec![0.0; cand.len()];
             e[at] = 1.0;
-            let x = self.solve_refined(j, &e);
+            let x = self.solve_refined(&cand, &geo, &e);
             self.stats.responses += 1;
             omega_v = x[at];
             let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
@@ -1506,6 +1573,45 @@ fn subset(geo: &Geometry, idx: &[usize], d: usize) -> Geometry {
 /// First time in (0, dt] at which the cubic Hermite interpolant of a gap (values `h0`, `h1`,
 /// slopes `d0`, `d1` at the ends) falls below `level` (h0 > level > h1 assumed; falls back to
 /// the secant).
+/// When a free pair at gap `h`, closing at rate `-d`, is predicted to reach the gap `level`:
+/// linearly, or, given its gap and rate `before` = (h, d, T) one step of length T earlier, along
+/// the cubic through both ends (the quadratic root refined by Newton). A closing pair is not
+/// trusted beyond twice its linear time; a pair predicted not to reach contact gives ∞.
+fn predicted_contact(h: f64, d: f64, before: Option<(f64, f64, f64)>, level: f64) -> f64 {
+    let t_lin = if d < 0.0 { (h - level) / -d } else { f64::INFINITY };
+    let Some((hp, dp, tp)) = before else { return t_lin };
+    let b = (2.0 * (hp - h + d * tp) / tp - (d - dp)) / (tp * tp);
+    let a = (d - dp + 3.0 * b * tp * tp) / (2.0 * tp);
+    let c = h - level;
+    // smallest positive root of c + d t + a t²
+    let disc = d * d - 4.0 * a * c;
+    let t0 = if a.abs() * c.abs() <= 1e-12 * d * d {
+        t_lin
+    } else if disc < 0.0 {
+        f64::INFINITY
+    } else {
+        let q = -0.5 * (d + d.signum() * disc.sqrt());
+        [q / a, c / q].into_iter().filter(|t| *t > 0.0).fold(f64::INFINITY, f64::min)
+    };
+    if !t0.is_finite() {
+        return if d < 0.0 { 2.0 * t_lin } else { f64::INFINITY };
+    }
+    let mut t = t0;
+    for _ in 0..3 {
+        let g = c + t * (d + t * (a + t * b));
+        let gd = d + t * (2.0 * a + 3.0 * b * t);
+        if gd >= 0.0 {
+            t = t0;
+            break;
+        }
+        t -= g / gd;
+    }
+    if !(t > 0.0 && t.is_finite()) {
+        t = t0;
+    }
+    t.min(2.0 * t_lin)
+}
+
 fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64, level: f64) -> f64 {
     let p = |s: f64| {
         let s2 = s * s;

@@ -9,6 +9,7 @@ pub mod error;
 pub mod observe;
 pub mod params;
 pub mod prepare;
+pub mod record;
 pub mod solver;
 
 pub use broadphase::{BroadPhase, Dim, LeBox};
@@ -17,3 +18,5 @@ pub use observe::{rattlers, Fields, Observe, PreState};
 pub use error::{AsmError, Result};
 pub use params::{Accuracy, Ensemble};
 pub use prepare::{prepare, PrepareParams, Sizes, Target};
+pub use record::Configuration;
+pub use solver::SolverPolicy;

@@ -1,6 +1,7 @@
 //! Parameters: ensembles and accuracy knobs.
 
 use crate::error::{AsmError, Result};
+use crate::solver::SolverPolicy;
 
 /// Thermodynamic ensemble of a run.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -51,6 +52,9 @@ pub struct Accuracy {
     pub projection_tol: f64,
     /// Neighbour-list skin [diameters].
     pub skin: f64,
+    /// How the solves with $N$ are done (every policy gives the same trajectory to round-off
+    /// amplified by the dynamics; they differ in time).
+    pub solver: SolverPolicy,
 }
 
 impl Default for Accuracy {
@@ -62,6 +66,7 @@ impl Default for Accuracy {
             force_tol: 1e-9,
             projection_tol: 1e-13,
             skin: 0.3,
+            solver: SolverPolicy::default(),
         }
     }
 }

@@ -1,14 +1,18 @@
-//! Sparse Cholesky of the contact matrix $N = S S^\top$ on faer.
+//! Linear algebra of the contact matrix $N = S S^\top$ on faer: assembly, sparse Cholesky and
+//! the solver policies.
 //!
-//! The symbolic analysis (AMD ordering, elimination tree, supernodes) depends only on the
-//! contact network, so it is done once per network and reused for every numeric
-//! factorisation while only the contact normals change.
+//! A pattern (the contacts of one network) is analysed symbolically (AMD ordering, elimination
+//! tree) once, when it is first factorised, and the analysis is reused for every numeric
+//! factorisation on that pattern. [`Factors`] keeps a few recent patterns and decides, by its
+//! [`SolverPolicy`], when to factorise and when to iterate with an older factor.
+
+use std::sync::Mutex;
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt::factor::{LltParams, LltRegularization};
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
-    SymmetricOrdering,
+    SymbolicCholeskyRaw, SymmetricOrdering,
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
 use faer::{Conj, MatMut, Par, Side, Spec};
@@ -16,8 +20,64 @@ use faer::{Conj, MatMut, Par, Side, Spec};
 /// Pivots of $N$ (whose diagonal is 2) below this are treated as redundant constraints.
 pub const PIVOT_EPSILON: f64 = 1e-14;
 /// Value given to a redundant pivot: large, so that the redundant contact decouples and
-/// carries (almost) no force, which is how a singular $N$ is solved (see `NMatrix::factor`).
+/// carries (almost) no force, which is how a singular $N$ is solved (see `NMatrix::factorize`).
 pub const PIVOT_DELTA: f64 = 1e14;
+
+/// How the engine solves with $N$.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum SolverPolicy {
+    /// The baseline: a new symbolic analysis and numeric factorisation every time the matrix
+    /// changes (new positions, new contact set).
+    Refactor,
+    /// Symbolic analysis reused per pattern; a numeric factorisation every time the matrix
+    /// changes.
+    Reuse,
+    /// Conjugate gradients on the current matrix, preconditioned by the most recent factor
+    /// (from earlier positions, possibly of another contact set); a new factor once a solve
+    /// costs more than the mean solve since the last factorisation (that factorisation
+    /// included), or when PCG does not converge in [`PCG_MAX_ITER`] iterations.
+    #[default]
+    Pcg,
+}
+
+impl SolverPolicy {
+    /// The policy's name, as the Python API and scenes spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            SolverPolicy::Refactor => "refactor",
+            SolverPolicy::Reuse => "reuse",
+            SolverPolicy::Pcg => "pcg",
+        }
+    }
+
+    /// Every policy, baseline first.
+    pub const ALL: [SolverPolicy; 3] = [SolverPolicy::Refactor, SolverPolicy::Reuse, SolverPolicy::Pcg];
+
+    /// The policy of that name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
+    }
+}
+
+/// PCG stops when the residual is below this times the right-hand side (2-norms). The force
+/// solves check the true residual afterwards and iterate on it, so this bounds the work per
+/// iteration, not the accuracy of the result.
+pub const PCG_TOL: f64 = 1e-12;
+/// PCG iterations after which a solve gives up and factorises.
+pub const PCG_MAX_ITER: usize = 40;
+
+/// Work counters of the linear algebra.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SolveCounts {
+    /// Symbolic analyses.
+    pub symbolic: u64,
+    /// Numeric factorisations.
+    pub numeric: u64,
+    /// Pairs of triangular solves with a factor (direct solves and PCG preconditioning).
+    pub solves: u64,
+    /// PCG iterations.
+    pub pcg_iterations: u64,
+}
 
 /// One entry of the lower triangle of $N$: `sign * n[a] . n[b]` (diagonal: `a == b`, value 2).
 #[derive(Clone, Copy, Debug)]
@@ -27,30 +87,28 @@ struct Fill {
     sign: f64,
 }
 
-/// The contact matrix $N$ of one contact network: its pattern, symbolic factor and, after
-/// [`NMatrix::factor`], its numeric Cholesky factor.
+/// $N + \rho I$ on one contact pattern: its values at one geometry and mask, and a Cholesky
+/// factor of the values it last factorised (which may be older than the values).
 pub struct NMatrix {
     pairs: Vec<(u32, u32)>,
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,
     fill: Vec<Fill>,
     values: Vec<f64>,
-    symbolic: Option<SymbolicCholesky<usize>>,
-    l_values: Vec<f64>,
-    buffer: MemBuffer,
-    factored: bool,
     shift: f64,
     active: Vec<bool>,
-    /// Symbolic analyses done since creation (a counter for benchmarks and tests).
-    pub n_symbolic: u64,
-    /// Numeric factorisations done since creation.
-    pub n_numeric: u64,
-    /// Triangular solve pairs done since creation.
-    pub n_solves: u64,
+    symbolic: Option<SymbolicCholesky<usize>>,
+    l_values: Vec<f64>,
+    /// Scratch of the factorisation and solves (a lock only so that the matrix is `Sync`).
+    buffer: Mutex<MemBuffer>,
+    /// The mask the factor was computed with; `None` before the first factorisation.
+    factor_mask: Option<Vec<bool>>,
+    /// Whether the factor is of the current values.
+    current: bool,
 }
 
 impl NMatrix {
-    /// The pattern and symbolic factor of $N$ for the contacts `pairs` (particle indices `(i, k)`).
+    /// The pattern of $N$ for the contacts `pairs` (particle indices `(i, k)`); no analysis yet.
     pub fn new(pairs: &[(u32, u32)], n_particles: usize) -> Self {
         let m = pairs.len();
         // incidence: for each particle, the contacts touching it with their sign in S
@@ -59,7 +117,7 @@ impl NMatrix {
             inc[i as usize].push((c as u32, -1.0));
             inc[k as usize].push((c as u32, 1.0));
         }
-        // (col, row, fill) with row >= col
+        // (col, row, fill) with row >= col; the diagonal comes first in its column
         let mut trip: Vec<(u32, u32, f64)> = Vec::with_capacity(m * 8);
         for c in 0..m as u32 {
             trip.push((c, c, 1.0));
@@ -79,48 +137,25 @@ impl NMatrix {
         for &(col, row, sign) in &trip {
             col_ptr[col as usize + 1] += 1;
             row_idx.push(row as usize);
-            fill.push(Fill {
-                a: col,
-                b: row,
-                sign,
-            });
+            fill.push(Fill { a: col, b: row, sign });
         }
         for j in 0..m {
             col_ptr[j + 1] += col_ptr[j];
         }
-        let mut this = NMatrix {
+        NMatrix {
             pairs: pairs.to_vec(),
             col_ptr,
             row_idx,
             values: vec![0.0; fill.len()],
             fill,
+            shift: 0.0,
+            active: vec![false; m],
             symbolic: None,
             l_values: Vec::new(),
-            buffer: MemBuffer::new(StackReq::empty()),
-            factored: false,
-            shift: 0.0,
-            active: Vec::new(),
-            n_symbolic: 0,
-            n_numeric: 0,
-            n_solves: 0,
-        };
-        if m > 0 {
-            let sym = factorize_symbolic_cholesky(
-                this.pattern(),
-                Side::Lower,
-                SymmetricOrdering::Amd,
-                CholeskySymbolicParams::default(),
-            )
-            .expect("symbolic Cholesky of the contact matrix");
-            let req = sym
-                .factorize_numeric_llt_scratch::<f64>(Par::Seq, Spec::<LltParams, f64>::default())
-                .or(sym.solve_in_place_scratch::<f64>(1, Par::Seq));
-            this.buffer = MemBuffer::new(req);
-            this.l_values = vec![0.0; sym.len_val()];
-            this.symbolic = Some(sym);
-            this.n_symbolic += 1;
+            buffer: Mutex::new(MemBuffer::new(StackReq::empty())),
+            factor_mask: None,
+            current: false,
         }
-        this
     }
 
     fn pattern(&self) -> SymbolicSparseColMatRef<'_, usize> {
@@ -143,34 +178,46 @@ impl NMatrix {
         self.row_idx.len()
     }
 
-    /// Number of stored entries of the Cholesky factor.
+    /// Number of stored entries of the Cholesky factor (0 before the first factorisation).
     pub fn nnz_factor(&self) -> usize {
         self.l_values.len()
     }
 
-    /// Fills $N$ from the contact normals (`normals[c]` is $n_c$, flat, `d` components each)
-    /// and factorises it numerically. Contacts with `mask[c] == false` are decoupled (unit
-    /// diagonal, no coupling), so that a network with contacts removed reuses the symbolic
-    /// factor of the full pattern; right-hand sides must be zero there.
-    ///
-    /// A singular $N$ (redundant contacts, states of self-stress) has pivots that vanish up to
-    /// round-off. These are replaced by [`PIVOT_DELTA`], which drops the redundant constraint:
-    /// the solution is then one valid force set among many (forces on redundant contacts ≈ 0)
-    /// and the velocities, which are unique, are exact.
-    ///
-    /// `shift` is added to the diagonal of the active contacts: the factor is of $N + \rho I$,
-    /// which is positive definite even where $N$ is singular (see the proximal solves of the
-    /// engine). [`NMatrix::mul`] multiplies by the unshifted $N$.
-    pub fn factor(&mut self, normals: &[f64], d: usize, mask: &[bool], shift: f64) {
-        self.factored = false;
+    /// Floating-point operations of one numeric factorisation, estimated from the symbolic
+    /// analysis ($\sum_j c_j^2$ over the column counts $c_j$ of the factor); 0 before it.
+    pub fn factor_flops(&self) -> f64 {
+        let Some(sym) = &self.symbolic else { return 0.0 };
+        match sym.raw() {
+            SymbolicCholeskyRaw::Simplicial(s) => s.col_ptr().windows(2).map(|w| ((w[1] - w[0]) as f64).powi(2)).sum(),
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let (begin, end, rows) = (s.supernode_begin(), s.supernode_end(), s.col_ptr_for_row_idx());
+                (0..s.n_supernodes())
+                    .map(|k| {
+                        let w = (end[k] - begin[k]) as f64;
+                        let below = (rows[k + 1] - rows[k]) as f64;
+                        w * (below + 0.5 * w).powi(2)
+                    })
+                    .sum()
+            }
+        }
+    }
+
+    /// Floating-point operations of one PCG iteration: a solve pair with the factor and a
+    /// product with $N$.
+    fn iteration_flops(&self) -> f64 {
+        4.0 * (self.l_values.len() + self.row_idx.len()) as f64
+    }
+
+    /// Fills the values from the contact normals (`normals[c]` is $n_c$, flat, `d` components
+    /// each). Contacts with `mask[c] == false` are decoupled (unit diagonal, no coupling), so
+    /// that a network with contacts removed keeps the pattern of the full one; right-hand
+    /// sides must be zero there. `shift` ($\rho$) is added to the diagonal of the active
+    /// contacts: the matrix is $N + \rho I$, positive definite even where $N$ is singular.
+    pub fn assemble(&mut self, normals: &[f64], d: usize, mask: &[bool], shift: f64) {
+        self.current = false;
         self.shift = shift;
         self.active.clear();
         self.active.extend_from_slice(mask);
-        let m = self.pairs.len();
-        if m == 0 {
-            self.factored = true;
-            return;
-        }
         for (v, f) in self.values.iter_mut().zip(&self.fill) {
             if !(mask[f.a as usize] && mask[f.b as usize]) {
                 *v = if f.a == f.b { 1.0 } else { 0.0 };
@@ -180,32 +227,78 @@ impl NMatrix {
             let dot: f64 = (0..d).map(|x| normals[a + x] * normals[b + x]).sum();
             *v = if f.a == f.b { 2.0 * dot + shift } else { f.sign * dot };
         }
-        let sym = self.symbolic.as_ref().expect("symbolic factor");
-        let a = SparseColMatRef::new(
-            SymbolicSparseColMatRef::new_checked(m, m, &self.col_ptr, None, &self.row_idx),
-            &self.values,
-        );
-        let reg = LltRegularization {
-            dynamic_regularization_delta: PIVOT_DELTA,
-            dynamic_regularization_epsilon: PIVOT_EPSILON,
-        };
-        sym.factorize_numeric_llt(
-            &mut self.l_values,
-            a,
-            Side::Lower,
-            reg,
-            Par::Seq,
-            MemStack::new(&mut self.buffer),
-            Spec::default(),
-        )
-        .expect("regularised LLT cannot fail");
-        self.factored = true;
-        self.n_numeric += 1;
     }
 
-    /// Solves $N x = b$ in place with the current factor.
-    pub fn solve_in_place(&mut self, b: &mut [f64]) {
-        assert!(self.factored, "solve before factor");
+    /// Forgets the symbolic analysis (the next factorisation redoes it).
+    pub fn forget_symbolic(&mut self) {
+        self.symbolic = None;
+        self.factor_mask = None;
+        self.current = false;
+    }
+
+    /// Whether the factor is of the current values.
+    pub fn is_factored(&self) -> bool {
+        self.current
+    }
+
+    /// Factorises the current values; returns whether a symbolic analysis was needed.
+    ///
+    /// A singular $N$ (redundant contacts, states of self-stress) has pivots that vanish up to
+    /// round-off (when the shift is tiny). These are replaced by [`PIVOT_DELTA`], which drops
+    /// the redundant constraint from that solve.
+    pub fn factorize(&mut self) -> bool {
+        let m = self.pairs.len();
+        let mut analysed = false;
+        if self.symbolic.is_none() && m > 0 {
+            let sym = factorize_symbolic_cholesky(
+                self.pattern(),
+                Side::Lower,
+                SymmetricOrdering::Amd,
+                CholeskySymbolicParams::default(),
+            )
+            .expect("symbolic Cholesky of the contact matrix");
+            let req = sym
+                .factorize_numeric_llt_scratch::<f64>(Par::Seq, Spec::<LltParams, f64>::default())
+                .or(sym.solve_in_place_scratch::<f64>(1, Par::Seq));
+            self.buffer = Mutex::new(MemBuffer::new(req));
+            self.l_values = vec![0.0; sym.len_val()];
+            self.symbolic = Some(sym);
+            analysed = true;
+        }
+        if let Some(sym) = &self.symbolic {
+            let a = SparseColMatRef::new(
+                SymbolicSparseColMatRef::new_checked(m, m, &self.col_ptr, None, &self.row_idx),
+                &self.values,
+            );
+            let reg = LltRegularization {
+                dynamic_regularization_delta: PIVOT_DELTA,
+                dynamic_regularization_epsilon: PIVOT_EPSILON,
+            };
+            sym.factorize_numeric_llt(
+                &mut self.l_values,
+                a,
+                Side::Lower,
+                reg,
+                Par::Seq,
+                MemStack::new(&mut self.buffer.lock().unwrap()),
+                Spec::default(),
+            )
+            .expect("regularised LLT cannot fail");
+        }
+        self.factor_mask = Some(self.active.clone());
+        self.current = true;
+        analysed
+    }
+
+    /// Assembles and factorises.
+    pub fn factor(&mut self, normals: &[f64], d: usize, mask: &[bool], shift: f64) {
+        self.assemble(normals, d, mask, shift);
+        self.factorize();
+    }
+
+    /// Solves in place with the factor (which may be of older values than the current ones).
+    pub fn solve_in_place(&self, b: &mut [f64]) {
+        assert!(self.factor_mask.is_some(), "solve before factor");
         let m = self.pairs.len();
         if m == 0 {
             return;
@@ -215,27 +308,283 @@ impl NMatrix {
             Conj::No,
             MatMut::from_column_major_slice_mut(b, m, 1),
             Par::Seq,
-            MemStack::new(&mut self.buffer),
+            MemStack::new(&mut self.buffer.lock().unwrap()),
         );
-        self.n_solves += 1;
     }
 
     /// $y = N x$ with the current values, without the shift (masked contacts: $y_c = x_c$).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
         y.iter_mut().for_each(|v| *v = 0.0);
         for (j, w) in self.col_ptr.windows(2).enumerate() {
-            for e in w[0]..w[1] {
+            // the diagonal is the first entry of its column
+            let diag = if self.active[j] { self.values[w[0]] - self.shift } else { self.values[w[0]] };
+            y[j] += diag * x[j];
+            for e in w[0] + 1..w[1] {
                 let i = self.row_idx[e];
-                let v = if i == j && self.active[i] { self.values[e] - self.shift } else { self.values[e] };
+                let v = self.values[e];
                 y[i] += v * x[j];
-                if i != j {
-                    y[j] += v * x[i];
-                }
+                y[j] += v * x[i];
             }
         }
     }
+
+    /// Diagonal entry `c` of the current (shifted) values.
+    fn diag(&self, c: usize) -> f64 {
+        self.values[self.col_ptr[c]]
+    }
 }
 
+/// Preconditioned conjugate gradients on the current values of `a` (shifted, active rows),
+/// with the factor of `p` as preconditioner: $P^{-1}$ on the contacts that `p` factorised
+/// active (`map[c]` is contact c's index in `p`, or `usize::MAX`), the diagonal elsewhere.
+/// Replaces `b` by the solution and returns the iterations, or leaves it and returns `None`
+/// when the residual does not fall below `tol |b|` in [`PCG_MAX_ITER`] iterations.
+fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], tol: f64, counts: &mut SolveCounts) -> Option<usize> {
+    let m = a.dim();
+    let pmask = p.factor_mask.as_ref()?;
+    let act: Vec<usize> = (0..m).filter(|&c| a.active[c]).collect();
+    let dot = |u: &[f64], v: &[f64]| -> f64 { act.iter().map(|&c| u[c] * v[c]).sum() };
+    let bn = dot(b, b).sqrt();
+    if bn == 0.0 {
+        return Some(0);
+    }
+    let mut work = vec![0.0; p.dim()];
+    let mut precond = |r: &[f64], z: &mut [f64], counts: &mut SolveCounts| {
+        work.iter_mut().for_each(|w| *w = 0.0);
+        for &c in &act {
+            let t = map[c];
+            if t != usize::MAX && pmask[t] {
+                work[t] = r[c];
+            }
+        }
+        p.solve_in_place(&mut work);
+        counts.solves += 1;
+        for &c in &act {
+            let t = map[c];
+            z[c] = if t != usize::MAX && pmask[t] { work[t] } else { r[c] / a.diag(c) };
+        }
+    };
+    let mut x = vec![0.0; m];
+    let mut r = b.to_vec();
+    let mut z = vec![0.0; m];
+    let mut q = vec![0.0; m];
+    precond(&r, &mut z, counts);
+    let mut d = z.clone();
+    let mut rz = dot(&r, &z);
+    for it in 1..=PCG_MAX_ITER {
+        counts.pcg_iterations += 1;
+        a.mul(&d, &mut q);
+        for &c in &act {
+            q[c] += a.shift * d[c];
+        }
+        let dq = dot(&d, &q);
+        if !(dq > 0.0 && rz > 0.0) {
+            return None;
+        }
+        let alpha = rz / dq;
+        for &c in &act {
+            x[c] += alpha * d[c];
+            r[c] -= alpha * q[c];
+        }
+        if dot(&r, &r).sqrt() <= tol * bn {
+            b.copy_from_slice(&x);
+            return Some(it);
+        }
+        precond(&r, &mut z, counts);
+        let rz_new = dot(&r, &z);
+        let beta = rz_new / rz;
+        rz = rz_new;
+        for &c in &act {
+            d[c] = z[c] + beta * d[c];
+        }
+    }
+    None
+}
+
+/// Index of each of `pairs` in the sorted `other`, or `usize::MAX`.
+fn index_map(pairs: &[(u32, u32)], other: &[(u32, u32)]) -> Vec<usize> {
+    let mut out = vec![usize::MAX; pairs.len()];
+    let mut t = 0;
+    for (c, p) in pairs.iter().enumerate() {
+        while t < other.len() && other[t] < *p {
+            t += 1;
+        }
+        if t < other.len() && other[t] == *p {
+            out[c] = t;
+        }
+    }
+    out
+}
+
+struct Entry {
+    m: NMatrix,
+    /// Epoch of the positions and mask the values were assembled at.
+    epoch: u64,
+    mask: Vec<bool>,
+    /// Order of the last factorisation (the most recent factor preconditions PCG).
+    stamp: u64,
+    /// $(N + \rho I)^{-1} r$ for the current values, once computed.
+    w: Option<Vec<f64>>,
+}
+
+/// Number of contact patterns kept.
+const CACHE: usize = 4;
+
+/// The recent contact patterns with their matrices and factors, and the policy that decides
+/// how to solve with them.
+pub struct Factors {
+    policy: SolverPolicy,
+    entries: Vec<Entry>,
+    stamp: u64,
+    /// Work since the last factorisation, in flops: the factorisation, then every PCG
+    /// iteration; and the number of PCG solves it served.
+    since_flops: f64,
+    since_solves: u64,
+    /// Work done so far.
+    pub counts: SolveCounts,
+}
+
+impl Factors {
+    /// No patterns yet.
+    pub fn new(policy: SolverPolicy) -> Self {
+        Factors { policy, entries: Vec::new(), stamp: 0, since_flops: 0.0, since_solves: 0, counts: SolveCounts::default() }
+    }
+
+    /// The policy.
+    pub fn policy(&self) -> SolverPolicy {
+        self.policy
+    }
+
+    /// Drops every pattern and factor (the counters stay).
+    pub fn clear(&mut self) {
+        self.entries.clear();
+    }
+
+    /// The matrix $N + \rho I$ of the pattern `pairs` with contacts `mask` active, at the
+    /// geometry with unit normals `normals` of the positions of `epoch` (assembled unless it
+    /// already is). Returns its handle for [`Factors::solve`] and [`Factors::mul`].
+    pub fn matrix(&mut self, pairs: &[(u32, u32)], mask: &[bool], normals: &[f64], d: usize, epoch: u64, shift: f64, n_particles: usize) -> usize {
+        let j = match self.entries.iter().position(|e| e.m.pairs() == pairs) {
+            Some(j) => j,
+            None => {
+                if self.policy == SolverPolicy::Refactor {
+                    self.entries.clear();
+                }
+                if self.entries.len() == CACHE {
+                    self.entries.remove(0);
+                }
+                let m = NMatrix::new(pairs, n_particles);
+                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: None });
+                self.entries.len() - 1
+            }
+        };
+        let e = &mut self.entries[j];
+        if e.epoch != epoch || e.mask != mask {
+            if self.policy == SolverPolicy::Refactor && e.mask != mask {
+                e.m.forget_symbolic();
+            }
+            e.m.assemble(normals, d, mask, shift);
+            e.epoch = epoch;
+            e.mask.clear();
+            e.mask.extend_from_slice(mask);
+            e.w = None;
+        }
+        j
+    }
+
+    fn factorize(&mut self, j: usize) {
+        self.stamp += 1;
+        let e = &mut self.entries[j];
+        self.counts.symbolic += e.m.factorize() as u64;
+        self.counts.numeric += 1;
+        e.stamp = self.stamp;
+        self.since_flops = e.m.factor_flops();
+        self.since_solves = 0;
+    }
+
+    /// The entry whose factor is the most recent.
+    fn latest(&self) -> Option<usize> {
+        (0..self.entries.len()).filter(|&k| self.entries[k].m.factor_mask.is_some()).max_by_key(|&k| self.entries[k].stamp)
+    }
+
+    /// Solves $(N + \rho I) x = b$ in place for matrix `j` (b zero on masked contacts), to
+    /// the relative residual `tol` when the policy iterates.
+    pub fn solve(&mut self, j: usize, b: &mut [f64], tol: f64) {
+        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() {
+            if let Some(k) = self.latest() {
+                let (a, p) = (&self.entries[j].m, &self.entries[k].m);
+                let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
+                if let Some(it) = pcg(a, p, &map, b, tol, &mut self.counts) {
+                    // refactorise once this solve cost more than the average solve since the
+                    // last factorisation, that factorisation included (a restart rule that
+                    // minimises the mean cost while the iterations grow with the staleness)
+                    let cost = it as f64 * p.iteration_flops();
+                    self.since_flops += cost;
+                    self.since_solves += 1;
+                    if cost * self.since_solves as f64 > self.since_flops {
+                        self.factorize(j);
+                    }
+                    return;
+                }
+            }
+        }
+        if !self.entries[j].m.is_factored() {
+            self.factorize(j);
+        }
+        self.entries[j].m.solve_in_place(b);
+        self.counts.solves += 1;
+    }
+
+    /// Solves in place with a matrix `a` kept outside the cache (assembled by the caller), by
+    /// the policy, without changing which factors are kept or when they are refreshed: the
+    /// trajectory does not depend on whether this solve was made.
+    pub fn solve_aside(&mut self, a: &mut NMatrix, b: &mut [f64], tol: f64) {
+        if self.policy == SolverPolicy::Pcg && !a.is_factored() {
+            if let Some(k) = self.latest() {
+                let p = &self.entries[k].m;
+                let map = index_map(a.pairs(), p.pairs());
+                if pcg(a, p, &map, b, tol, &mut self.counts).is_some() {
+                    return;
+                }
+            }
+        }
+        if !a.is_factored() {
+            self.counts.symbolic += a.factorize() as u64;
+            self.counts.numeric += 1;
+        }
+        a.solve_in_place(b);
+        self.counts.solves += 1;
+    }
+
+    /// The matrix of pattern `pairs` whose factor was computed with contacts `mask` active,
+    /// if there is one (its factor may be of older positions).
+    pub fn find(&self, pairs: &[(u32, u32)], mask: &[bool]) -> Option<usize> {
+        self.entries.iter().position(|e| e.m.pairs() == pairs && e.m.factor_mask.as_deref() == Some(mask))
+    }
+
+    /// Solves with the factor that matrix `j` holds, whatever positions it was computed at
+    /// (an approximate inverse, for Newton iterations).
+    pub fn solve_stale(&mut self, j: usize, b: &mut [f64]) {
+        self.entries[j].m.solve_in_place(b);
+        self.counts.solves += 1;
+    }
+
+    /// $y = N x$ for matrix `j` (unshifted).
+    pub fn mul(&self, j: usize, x: &[f64], y: &mut [f64]) {
+        self.entries[j].m.mul(x, y);
+    }
+
+    /// $(N + \rho I)^{-1} r$ for matrix `j`, computed once per assembly.
+    pub fn solve_r(&mut self, j: usize, r: &[f64], tol: f64) -> Vec<f64> {
+        if let Some(w) = &self.entries[j].w {
+            return w.clone();
+        }
+        let mut w = r.to_vec();
+        self.solve(j, &mut w, tol);
+        self.entries[j].w = Some(w.clone());
+        w
+    }
+}
 #[cfg(test)]
 mod tests {
     use super::*;

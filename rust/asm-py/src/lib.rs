@@ -2,7 +2,7 @@
 //! lives in the `asm_rs` package; this crate only converts arrays and errors.
 
 use asm_core::{
-    prepare, Accuracy, AsmError, BroadPhase, Dim, Ensemble, Event, EventKind, Observe, PrepareParams, SavedState,
+    prepare, Accuracy, AsmError, SolverPolicy, BroadPhase, Dim, Ensemble, Event, EventKind, Observe, PrepareParams, SavedState,
     Simulation, Sizes, Stats, Target,
 };
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
@@ -167,11 +167,20 @@ fn ensemble_of(ensemble: &str, pressure: Option<f64>, max_compression_rate: f64)
     }
 }
 
+const SOLVERS: &str = "\"refactor\", \"reuse\" or \"pcg\"";
+
 fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
     let mut a = Accuracy::default();
     if let Some(d) = acc {
         for (k, v) in d.iter() {
             let key: String = k.extract()?;
+            if key == "solver" {
+                let name: String = v.extract()?;
+                a.solver = SolverPolicy::from_name(&name).ok_or_else(|| {
+                    to_pyerr(d.py(), AsmError::invalid("solver", format!("{name:?}"), SOLVERS))
+                })?;
+                continue;
+            }
             let val: f64 = v.extract()?;
             match key.as_str() {
                 "max_step" => a.max_step = val,
@@ -186,7 +195,7 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
                         AsmError::invalid(
                             "accuracy",
                             format!("{key:?}"),
-                            "keys max_step, max_displacement, event_tol, force_tol, projection_tol, skin",
+                            "keys max_step, max_displacement, event_tol, force_tol, projection_tol, skin, solver",
                         ),
                     ))
                 }
@@ -404,6 +413,7 @@ impl PySimulation {
         d.set_item("force_tol", a.force_tol)?;
         d.set_item("projection_tol", a.projection_tol)?;
         d.set_item("skin", a.skin)?;
+        d.set_item("solver", a.solver.name())?;
         Ok(d)
     }
     /// (rows, cols, values) of S.
@@ -479,6 +489,7 @@ impl PySimulation {
             "accuracy",
             PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin]),
         )?;
+        d.set_item("solver", a.solver.name())?;
         let o = st.observe;
         d.set_item("observe", PyArray1::from_vec(py, vec![o.response_every, o.pre_state_every, o.fields_every]))?;
         d.set_item("net", PyArray1::from_vec(py, st.net.iter().flat_map(|&(i, k)| [i as i64, k as i64]).collect()))?;
@@ -499,6 +510,9 @@ impl PySimulation {
         let vec_f = |k: &str| -> PyResult<Vec<f64>> { get(k)?.extract() };
         let dim: usize = get("dim")?.extract()?;
         let acc = vec_f("accuracy")?;
+        let solver_name: String = get("solver")?.extract()?;
+        let solver = SolverPolicy::from_name(&solver_name)
+            .ok_or_else(|| to_pyerr(py, AsmError::invalid("solver", format!("{solver_name:?}"), SOLVERS)))?;
         let obs: Vec<u64> = get("observe")?.extract()?;
         let net: Vec<i64> = get("net")?.extract()?;
         let ens: String = get("ensemble")?.extract()?;
@@ -524,6 +538,7 @@ impl PySimulation {
             symbolic: stat("symbolic_factorizations")?,
             numeric: stat("numeric_factorizations")?,
             solves: stat("solves")?,
+            pcg_iterations: stat("pcg_iterations")?,
             prox_steps: stat("prox_steps")?,
             responses: stat("responses")?,
             pre_states: stat("pre_states")?,
@@ -543,6 +558,7 @@ impl PySimulation {
                 force_tol: acc[3],
                 projection_tol: acc[4],
                 skin: acc[5],
+                solver,
             },
             observe: Observe { response_every: obs[0], pre_state_every: obs[1], fields_every: obs[2] },
             net: net.chunks_exact(2).map(|c| (c[0] as u32, c[1] as u32)).collect(),
@@ -577,6 +593,7 @@ fn stats_dict<'py>(py: Python<'py>, s: Stats) -> PyResult<Bound<'py, PyDict>> {
     d.set_item("symbolic_factorizations", s.symbolic)?;
     d.set_item("numeric_factorizations", s.numeric)?;
     d.set_item("solves", s.solves)?;
+    d.set_item("pcg_iterations", s.pcg_iterations)?;
     d.set_item("prox_steps", s.prox_steps)?;
     d.set_item("responses", s.responses)?;
     d.set_item("pre_states", s.pre_states)?;
