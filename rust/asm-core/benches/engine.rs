@@ -1,8 +1,8 @@
-//! Costs of the parts of one event on recorded states (`benches/states/`): contact detection,
+//! Costs of the parts of one event on every recorded state (`benches/states/`): contact detection,
 //! assembly of N, symbolic and numeric factorisation, one solve pair (the floor of a
 //! collision's cost), one PCG solve with a stale factor, the LCP from scratch, and one whole
 //! collision with each solver policy. `cargo bench -p asm-core` (add a filter, e.g.
-//! `-- 2d_n1024`, to run one state).
+//! `-- 2d_n1024`, to run one state). States are recorded by the throughput example.
 use asm_core::solver::NMatrix;
 use asm_core::{BroadPhase, Configuration, Dim, Ensemble, Accuracy, Simulation, SolverPolicy};
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
@@ -10,8 +10,23 @@ use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::Duration;
 
-/// The recorded states: (name, dimension, pressure).
-const STATES: [(&str, usize, f64); 2] = [("2d_n1024_p100_seed1", 2, 100.0), ("3d_n2000_p1000_seed1", 3, 1000.0)];
+/// The recorded states, `{D}d_n{N}_p{P}_seed{S}.txt`: (name, dimension, pressure).
+fn states() -> Vec<(String, usize, f64)> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("benches/states");
+    let mut out: Vec<(String, usize, f64)> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.ok()?.path().file_stem()?.to_str()?.to_string();
+            let parts: Vec<&str> = name.split('_').collect();
+            let d = parts.first()?.strip_suffix('d')?.parse().ok()?;
+            let p = parts.get(2)?.strip_prefix('p')?.parse().ok()?;
+            Some((name, d, p))
+        })
+        .collect();
+    out.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    out
+}
 
 fn load<const D: usize>(name: &str, p: f64, solver: SolverPolicy) -> Option<Simulation<D>>
 where
@@ -100,10 +115,10 @@ where
 }
 
 fn benches(c: &mut Criterion) {
-    for (name, d, p) in STATES {
+    for (name, d, p) in states() {
         match d {
-            2 => bench_state::<2>(c, name, p),
-            _ => bench_state::<3>(c, name, p),
+            2 => bench_state::<2>(c, &name, p),
+            _ => bench_state::<3>(c, &name, p),
         }
     }
 }

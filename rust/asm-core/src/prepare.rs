@@ -1,9 +1,9 @@
-//! Preparation of a sheared steady state from a seeded random dilute start.
+//! Preparation of a sheared steady state from a seeded random start.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::broadphase::{BroadPhase, Dim};
+use crate::broadphase::{BroadPhase, Dim, LeBox};
 use crate::engine::Simulation;
 use crate::error::{AsmError, Result};
 use crate::observe::Observe;
@@ -179,10 +179,106 @@ fn random_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> 
     Some((pos, l))
 }
 
-/// A steady state of N particles prepared from a seeded random dilute start: compression
-/// under shear at a bounded rate up to the target pressure (then constant pressure) or the
-/// target packing fraction (then constant volume), then `equilibration_strain` of shear.
-/// The returned state has strain 0 and an empty event log. Same seed and build: same state.
+/// A dense start without overlaps: uniformly random centres at packing fraction `phi`,
+/// relaxed by FIRE (Bitzek et al. 2006) on the harmonic overlap energy until no pair overlaps.
+/// Below jamming the energy vanishes in finitely many steps; if it does not within the
+/// iteration budget, the configuration is expanded by 1 % and relaxed again. Returns the
+/// positions, the box side and the packing fraction reached.
+fn soft_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> (Vec<[f64; D]>, f64, f64)
+where
+    Dim<D>: BroadPhase,
+{
+    let n = radii.len();
+    let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
+    let dmean = 2.0 * radii.iter().sum::<f64>() / n as f64;
+    let mut l = (vol / phi).powf(1.0 / D as f64);
+    let mut x: Vec<f64> = (0..n * D).map(|_| rng.random::<f64>() * l).collect();
+    let margin = 0.3 * dmean;
+    let forces = |x: &[f64], l: f64, pairs: &[(u32, u32)], f: &mut [f64]| -> bool {
+        f.iter_mut().for_each(|v| *v = 0.0);
+        let mut overlap = false;
+        for &(i, k) in pairs {
+            let (i, k) = (i as usize, k as usize);
+            let mut d = [0.0; D];
+            for a in 0..D {
+                d[a] = x[k * D + a] - x[i * D + a];
+                d[a] -= l * (d[a] / l).round();
+            }
+            let r = d.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let s = radii[i] + radii[k];
+            if r < s {
+                overlap = true;
+                let g = (s - r) / (s * r.max(1e-300));
+                for a in 0..D {
+                    f[k * D + a] += g * d[a];
+                    f[i * D + a] -= g * d[a];
+                }
+            }
+        }
+        overlap
+    };
+    let mut f = vec![0.0; n * D];
+    let mut v = vec![0.0; n * D];
+    loop {
+        let bx = LeBox { length: l, offset: 0.0 };
+        let mut pairs = Dim::<D>::candidate_pairs_cells(&x, radii, margin, bx);
+        let mut moved = vec![0.0f64; n];
+        let (mut dt, dt_max, mut alpha, mut n_pos) = (0.05 * dmean, 0.5 * dmean, 0.1, 0usize);
+        v.iter_mut().for_each(|a| *a = 0.0);
+        let mut overlap = forces(&x, l, &pairs, &mut f);
+        for _ in 0..200_000 {
+            if !overlap {
+                return (x.chunks(D).map(|c| std::array::from_fn(|a| c[a])).collect(), l, vol / l.powi(D as i32));
+            }
+            // semi-implicit Euler with a bounded displacement
+            for a in 0..n * D {
+                v[a] += f[a] * dt;
+            }
+            let mut rebuild = false;
+            for i in 0..n {
+                let step = (0..D).map(|a| (v[i * D + a] * dt).powi(2)).sum::<f64>().sqrt();
+                let scale = if step > 0.05 * dmean { 0.05 * dmean / step } else { 1.0 };
+                for a in 0..D {
+                    x[i * D + a] = (x[i * D + a] + v[i * D + a] * dt * scale).rem_euclid(l);
+                }
+                moved[i] += step * scale;
+                rebuild |= moved[i] > 0.5 * margin;
+            }
+            if rebuild {
+                pairs = Dim::<D>::candidate_pairs_cells(&x, radii, margin, bx);
+                moved.iter_mut().for_each(|m| *m = 0.0);
+            }
+            overlap = forces(&x, l, &pairs, &mut f);
+            let power: f64 = f.iter().zip(&v).map(|(a, b)| a * b).sum();
+            if power > 0.0 {
+                let (vn, fn_) = (v.iter().map(|a| a * a).sum::<f64>().sqrt(), f.iter().map(|a| a * a).sum::<f64>().sqrt());
+                for a in 0..n * D {
+                    v[a] = (1.0 - alpha) * v[a] + alpha * vn * f[a] / fn_.max(1e-300);
+                }
+                n_pos += 1;
+                if n_pos > 5 {
+                    dt = (dt * 1.1).min(dt_max);
+                    alpha *= 0.99;
+                }
+            } else {
+                v.iter_mut().for_each(|a| *a = 0.0);
+                dt *= 0.5;
+                alpha = 0.1;
+                n_pos = 0;
+            }
+        }
+        // jammed at this density: expand and relax again
+        x.iter_mut().for_each(|a| *a *= 1.01);
+        l *= 1.01;
+    }
+}
+
+/// A steady state of N particles prepared from a seeded random start: a dense packing
+/// without overlaps below jamming (FIRE on soft overlaps; random sequential addition when
+/// the target packing fraction is dilute), compressed under shear at a bounded rate up to
+/// the target pressure (then constant pressure) or the target packing fraction (then
+/// constant volume), then `equilibration_strain` of shear. The returned state has strain 0
+/// and an empty event log. Same seed and build: same state.
 pub fn prepare<const D: usize>(p: &PrepareParams) -> Result<Simulation<D>>
 where
     Dim<D>: BroadPhase,
@@ -207,20 +303,29 @@ where
     }
     let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
     let radii: Vec<f64> = diameters(p.n, p.sizes, &mut rng)?.iter().map(|d| d / 2.0).collect();
-    let mut phi0 = if D == 2 { 0.3 } else { 0.2 };
-    if let Target::PackingFraction(x) = p.target {
-        phi0 = f64::min(phi0, x);
-    }
+    // the start: dense but below jamming, so that the compression under shear is short
+    let (rsa_max, dense) = if D == 2 { (0.3, 0.80) } else { (0.2, 0.58) };
+    let mut phi0 = match p.target {
+        Target::Pressure(_) => dense,
+        // a little below the target, so that `compress_to` lands on it exactly
+        Target::PackingFraction(x) => 0.97 * x.min(dense),
+    };
     // a box big enough for the neighbour search
     let amax = radii.iter().cloned().fold(0.0, f64::max);
     let lmin = 2.0 * (2.0 * amax + p.accuracy.skin) * 1.05;
     let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
     phi0 = phi0.min(vol / lmin.powi(D as i32));
-    let (pos, l) = loop {
-        if let Some(s) = random_start::<D>(&radii, phi0, &mut rng) {
-            break s;
+    let (pos, l) = if phi0 > rsa_max {
+        let (pos, l, phi) = soft_start::<D>(&radii, phi0, &mut rng);
+        phi0 = phi;
+        (pos, l)
+    } else {
+        loop {
+            if let Some(s) = random_start::<D>(&radii, phi0, &mut rng) {
+                break s;
+            }
+            phi0 *= 0.8;
         }
-        phi0 *= 0.8;
     };
     let mut sim = match p.target {
         Target::Pressure(target) => {
