@@ -1399,15 +1399,20 @@ where
         (self.forces.iter().map(|f| f.abs()).sum::<f64>() / m).max(1e-300)
     }
 
-    /// Relative radial velocity below which a touching pair is neither approaching nor separating.
+    /// Relative radial velocity below which a touching pair is neither approaching nor
+    /// separating: round-off of the velocities, and 10 times the accuracy to which the force
+    /// solves hold the contact velocities (see `prox_converged`).
     fn velocity_tol(&self) -> f64 {
-        1e-12 * (1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max))
+        let fmax = self.forces.iter().fold(0.0f64, |a, f| a.max(f.abs()));
+        1e-12 * (1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max)) + 10.0 * PROX_TOL * 4.0 * fmax
     }
 
-    /// A free pair at (or within the tolerance of) contact and approaching; when overlapping
-    /// by round-off, any approach counts.
+    /// A free pair at (or within the tolerance of) contact and approaching faster than
+    /// round-off. (A pair that has just opened sits at a round-off gap with a round-off
+    /// rate of either sign; it is not a collision. If it does approach, its rate grows past
+    /// `vtol` or its gap past the event tolerance, and it collides then.)
     fn is_colliding(&self, h: f64, hd: f64, vtol: f64) -> bool {
-        h < self.acc.event_tol * self.mean_diameter && (hd < -vtol || (h < 0.0 && hd < 0.0))
+        h < self.acc.event_tol * self.mean_diameter && hd < -vtol
     }
 
     fn has_collision(&self, free: &[(u32, u32, f64, f64)]) -> bool {

@@ -1,3 +1,4 @@
 //! Integration tests of asm-core (one binary).
 mod analytic;
 mod checkpoint;
+mod policies;
