@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from . import errors
 from ._asm_rs import __version__
-from ._simulation import Accuracy, Simulation
+from ._simulation import Accuracy, Simulation, accuracy_preset
 from .runner import info, read_table, run_scene
 from .scene import Scene
 from .errors import AsmError, InputError, NumericalError, OverlapError, UnreachableError
@@ -16,6 +16,7 @@ from .errors import AsmError, InputError, NumericalError, OverlapError, Unreacha
 __all__ = [
     "__version__",
     "Accuracy",
+    "accuracy_preset",
     "AsmError",
     "InputError",
     "NumericalError",

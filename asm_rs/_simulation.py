@@ -22,8 +22,19 @@ Sizes = Literal["monodisperse", "bidisperse", "polydisperse"]
 Solver = Literal["refactor", "reuse", "pcg"]
 
 
-def _accuracy(accuracy: Accuracy | None, solver: Solver | None) -> dict[str, object]:
-    acc: dict[str, object] = dict(accuracy or {})
+Preset = Literal["exact", "balanced", "fast"]
+
+
+def accuracy_preset(name: Preset) -> Accuracy:
+    """The knobs of a named preset: ``"balanced"`` (the default), ``"exact"`` (every tolerance
+    near round-off) or ``"fast"`` (looser event and force tolerances); see the README's
+    accuracy-against-time table for what each costs and changes."""
+    return Accuracy(**_asm_rs.accuracy_preset(name))  # type: ignore[typeddict-item]
+
+
+def _accuracy(accuracy: Accuracy | Preset | None, solver: Solver | None) -> dict[str, object]:
+    base = accuracy_preset(accuracy) if isinstance(accuracy, str) else accuracy
+    acc: dict[str, object] = dict(base or {})
     if solver is not None:
         acc["solver"] = solver
     return acc
@@ -38,6 +49,7 @@ class Accuracy(TypedDict, total=False):
     force_tol: float
     projection_tol: float
     skin: float
+    solver_tol: float
     solver: Solver
 
 
@@ -105,13 +117,14 @@ class Simulation:
         ensemble: Ensemble = "volume",
         pressure: float | None = None,
         max_compression_rate: float = 0.1,
-        accuracy: Accuracy | None = None,
+        accuracy: Accuracy | Preset | None = None,
         solver: Solver | None = None,
     ) -> Simulation:
         """An explicit configuration: ``positions`` (N, D) float64 with D = 2 or 3, ``radii``
         (N,), a periodic box of side ``box_length`` with Lees–Edwards offset (the image one box
         up in y sits at x + offset). Touching pairs (|gap| ≤ 1e-9 diameters) start in contact.
-        ``ensemble="pressure"`` needs ``pressure`` (the target p*). ``solver`` (or
+        ``ensemble="pressure"`` needs ``pressure`` (the target p*). ``accuracy`` is a
+        dict of knobs or a preset name (:func:`accuracy_preset`). ``solver`` (or
         ``accuracy["solver"]``) picks how the solves with N are done: ``"pcg"`` (default),
         ``"reuse"`` or ``"refactor"`` (see the README)."""
         pos = _float_array(positions, "positions", 2)
@@ -143,7 +156,7 @@ class Simulation:
         seed: int,
         max_compression_rate: float = 0.1,
         equilibration_strain: float = 1.0,
-        accuracy: Accuracy | None = None,
+        accuracy: Accuracy | Preset | None = None,
         solver: Solver | None = None,
     ) -> Simulation:
         """A sheared steady state prepared from a seeded random dilute start: compressed under

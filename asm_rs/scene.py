@@ -134,7 +134,8 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class AccuracySpec:
-    """Accuracy knobs (see the README for their meaning and defaults)."""
+    """Accuracy knobs (see the README for their meaning and defaults). In a scene file,
+    ``accuracy = "fast"`` (or ``"exact"``, ``"balanced"``) takes a named preset."""
 
     max_step: float = 0.05
     max_displacement: float = 0.02
@@ -142,6 +143,7 @@ class AccuracySpec:
     force_tol: float = 1e-9
     projection_tol: float = 1e-13
     skin: float = 0.3
+    solver_tol: float = 1e-14
     solver: Literal["refactor", "reuse", "pcg"] = "pcg"
 
     _checks = {
@@ -151,7 +153,16 @@ class AccuracySpec:
         "force_tol": (_positive, "a finite number > 0"),
         "projection_tol": (_positive, "a finite number > 0"),
         "skin": (_positive, "a finite number > 0"),
+        "solver_tol": (lambda v: 1e-16 <= v <= 1e-6, "a number in [1e-16, 1e-6]"),
     }
+
+
+def _preset(name: str, path: str) -> dict[str, Any]:
+    from ._simulation import accuracy_preset
+
+    if name not in ("exact", "balanced", "fast"):
+        raise InputError(f'invalid {path} = {name!r}: allowed is "exact", "balanced", "fast" or a table of knobs')
+    return dict(accuracy_preset(name))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -379,6 +390,8 @@ def _convert(tp: Any, value: Any, path: str, check: tuple[Any, str] | None) -> A
             return None
         return _convert(inner, value, path, check)
     if dataclasses.is_dataclass(tp):
+        if tp is AccuracySpec and isinstance(value, str):
+            value = _preset(value, path)
         if isinstance(value, tp):
             _check_instance(value, path)
             return value

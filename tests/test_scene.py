@@ -84,6 +84,9 @@ BAD = [
     ({"accuracy": {"event_tol": 0.1}}, "scene.accuracy.event_tol = 0.1", "1e-3"),
     ({"accuracy": {"projection_tol": 1e-9}}, "scene.accuracy.projection_tol", "event_tol"),
     ({"accuracy": {"tolerance": 1.0}}, "scene.accuracy.tolerance", "unknown field"),
+    ({"accuracy": {"solver": "lu"}}, "scene.accuracy.solver = 'lu'", '"refactor" or "reuse" or "pcg"'),
+    ({"accuracy": {"solver_tol": 1e-3}}, "scene.accuracy.solver_tol = 0.001", "1e-16, 1e-6"),
+    ({"accuracy": "sloppy"}, "scene.accuracy = 'sloppy'", '"exact", "balanced", "fast"'),
     ({"observables": {"colisions": {}}}, "scene.observables.colisions", "allowed are collisions"),
     ({"observables": {"collisions": {"every": 0}}}, "scene.observables.collisions.every = 0", ">= 1"),
     ({"observables": {"collisions": {"pre_state": 1}}}, "scene.observables.collisions.pre_state = 1", "true or false"),
@@ -104,6 +107,18 @@ def test_bad_python_objects_are_rejected_too():
         S.Scene(system=S.System(n=0))
     with pytest.raises(asm_rs.InputError, match="scene.run.strain = -1"):
         S.Scene(run=S.RunSpec(strain=-1))
+
+
+def test_accuracy_presets_and_solver():
+    fast = S.Scene.from_toml('accuracy = "fast"\n').accuracy
+    assert fast == S.AccuracySpec(**asm_rs.accuracy_preset("fast"))
+    assert fast.event_tol > S.AccuracySpec().event_tol
+    assert S.Scene.from_toml('[accuracy]\nsolver = "refactor"\n').accuracy.solver == "refactor"
+    assert S.AccuracySpec() == S.AccuracySpec(**asm_rs.accuracy_preset("balanced"))
+    sim = asm_rs.Simulation.from_state([[0.0, 0.0], [3.0, 0.0]], [0.5, 0.5], 8.0, accuracy="exact", solver="reuse")
+    assert sim.accuracy["solver"] == "reuse" and sim.accuracy["event_tol"] == 1e-12
+    with pytest.raises(asm_rs.InputError, match="solver"):
+        asm_rs.Simulation.from_state([[0.0, 0.0], [3.0, 0.0]], [0.5, 0.5], 8.0, solver="lu")  # type: ignore[arg-type]
 
 
 def test_toml_syntax_error_is_an_input_error():

@@ -140,8 +140,6 @@ struct NeighbourList<const D: usize> {
 
 /// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
 const PROX_SHIFT: f64 = 1e-12;
-/// Relative contact-velocity residual at which the proximal solves stop.
-const PROX_TOL: f64 = 1e-14;
 /// Proximal steps allowed per solve before the forces are declared divergent.
 const MAX_PROX: usize = 200;
 
@@ -778,11 +776,11 @@ where
             res = res.max((nz[x] + geo.gamma[x] + kappa * geo.r[x]).abs());
             scale = scale.max(geo.gamma[x].abs() + (kappa * geo.r[x]).abs() + 4.0 * z[x].abs());
         }
-        res <= PROX_TOL * scale
+        res <= self.acc.solver_tol * scale
     }
 
     /// Exact forces and κ on a fixed active set, $N f = -(\gamma + \kappa r)$: proximal steps from
-    /// the forces `start` (κ `k0`) until the contact velocities vanish to [`PROX_TOL`]. Where
+    /// the forces `start` (κ `k0`) until the contact velocities vanish to `solver_tol`. Where
     /// $N$ is singular the forces along its null space keep their start values; a rigid loop
     /// that carries pressure gets κ and its force from the pressure. `None` when the steps do
     /// not converge: the set has no solution (the strain rate loads a state of self-stress),
@@ -1404,7 +1402,7 @@ where
     /// solves hold the contact velocities (see `prox_converged`).
     fn velocity_tol(&self) -> f64 {
         let fmax = self.forces.iter().fold(0.0f64, |a, f| a.max(f.abs()));
-        1e-12 * (1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max)) + 10.0 * PROX_TOL * 4.0 * fmax
+        1e-12 * (1.0 + self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max)) + 10.0 * self.acc.solver_tol * 4.0 * fmax
     }
 
     /// A free pair at (or within the tolerance of) contact and approaching faster than

@@ -52,6 +52,9 @@ pub struct Accuracy {
     pub projection_tol: f64,
     /// Neighbour-list skin [diameters].
     pub skin: f64,
+    /// The force solves stop when the contact velocities vanish to this, relative to the
+    /// terms of their sum (the affine rates and the forces).
+    pub solver_tol: f64,
     /// How the solves with $N$ are done (every policy gives the same trajectory to round-off
     /// amplified by the dynamics; they differ in time).
     pub solver: SolverPolicy,
@@ -66,6 +69,7 @@ impl Default for Accuracy {
             force_tol: 1e-9,
             projection_tol: 1e-13,
             skin: 0.3,
+            solver_tol: 1e-14,
             solver: SolverPolicy::default(),
         }
     }
@@ -80,6 +84,37 @@ fn positive(field: &str, v: f64) -> Result<()> {
 }
 
 impl Accuracy {
+    /// Names of the presets, from the most accurate to the fastest.
+    pub const PRESETS: [&'static str; 3] = ["exact", "balanced", "fast"];
+
+    /// A named preset, chosen from the measured front of accuracy against time (README,
+    /// "What accuracy costs"): `"balanced"` is the default; `"exact"` tightens every
+    /// tolerance to near round-off; `"fast"` loosens the event and force tolerances.
+    pub fn preset(name: &str) -> Option<Accuracy> {
+        let d = Accuracy::default();
+        match name {
+            "exact" => Some(Accuracy {
+                max_step: 0.02,
+                max_displacement: 0.01,
+                event_tol: 1e-12,
+                force_tol: 1e-11,
+                projection_tol: 1e-14,
+                solver_tol: 1e-15,
+                ..d
+            }),
+            "balanced" => Some(d),
+            "fast" => Some(Accuracy {
+                event_tol: 1e-7,
+                force_tol: 1e-6,
+                projection_tol: 1e-10,
+                solver_tol: 1e-12,
+                max_displacement: 0.05,
+                ..d
+            }),
+            _ => None,
+        }
+    }
+
     /// Checks every knob.
     pub fn validate(&self) -> Result<()> {
         positive("max_step", self.max_step)?;
@@ -88,6 +123,9 @@ impl Accuracy {
         positive("force_tol", self.force_tol)?;
         positive("projection_tol", self.projection_tol)?;
         positive("skin", self.skin)?;
+        if !(self.solver_tol >= 1e-16 && self.solver_tol <= 1e-6) {
+            return Err(AsmError::invalid("solver_tol", self.solver_tol, "a number in [1e-16, 1e-6]"));
+        }
         if self.event_tol > 1e-3 {
             return Err(AsmError::invalid(
                 "event_tol",

@@ -189,13 +189,14 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
                 "force_tol" => a.force_tol = val,
                 "projection_tol" => a.projection_tol = val,
                 "skin" => a.skin = val,
+                "solver_tol" => a.solver_tol = val,
                 _ => {
                     return Err(to_pyerr(
                         d.py(),
                         AsmError::invalid(
                             "accuracy",
                             format!("{key:?}"),
-                            "keys max_step, max_displacement, event_tol, force_tol, projection_tol, skin, solver",
+                            "keys max_step, max_displacement, event_tol, force_tol, projection_tol, skin, solver_tol, solver",
                         ),
                     ))
                 }
@@ -203,6 +204,28 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
         }
     }
     Ok(a)
+}
+
+/// The knobs of a named accuracy preset ("exact", "balanced", "fast").
+#[pyfunction]
+fn accuracy_preset<'py>(py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyDict>> {
+    let a = Accuracy::preset(name).ok_or_else(|| {
+        to_pyerr(py, AsmError::invalid("accuracy", format!("{name:?}"), "\"exact\", \"balanced\" or \"fast\""))
+    })?;
+    accuracy_dict(py, a)
+}
+
+fn accuracy_dict<'py>(py: Python<'py>, a: Accuracy) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("max_step", a.max_step)?;
+    d.set_item("max_displacement", a.max_displacement)?;
+    d.set_item("event_tol", a.event_tol)?;
+    d.set_item("force_tol", a.force_tol)?;
+    d.set_item("projection_tol", a.projection_tol)?;
+    d.set_item("skin", a.skin)?;
+    d.set_item("solver_tol", a.solver_tol)?;
+    d.set_item("solver", a.solver.name())?;
+    Ok(d)
 }
 
 /// The compiled engine behind `asm_rs.Simulation` (2D or 3D, chosen at construction).
@@ -405,16 +428,7 @@ impl PySimulation {
     }
     /// Accuracy knobs as a dict.
     fn accuracy<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let a = self.inner.accuracy();
-        let d = PyDict::new(py);
-        d.set_item("max_step", a.max_step)?;
-        d.set_item("max_displacement", a.max_displacement)?;
-        d.set_item("event_tol", a.event_tol)?;
-        d.set_item("force_tol", a.force_tol)?;
-        d.set_item("projection_tol", a.projection_tol)?;
-        d.set_item("skin", a.skin)?;
-        d.set_item("solver", a.solver.name())?;
-        Ok(d)
+        accuracy_dict(py, self.inner.accuracy())
     }
     /// (rows, cols, values) of S.
     fn constraint_triplets<'py>(
@@ -487,7 +501,7 @@ impl PySimulation {
         let a = st.accuracy;
         d.set_item(
             "accuracy",
-            PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin]),
+            PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin, a.solver_tol]),
         )?;
         d.set_item("solver", a.solver.name())?;
         let o = st.observe;
@@ -523,7 +537,7 @@ impl PySimulation {
                 max_compression_rate: get("max_compression_rate")?.extract()?,
             },
         };
-        if acc.len() != 6 || obs.len() != 3 || net.len() % 2 != 0 {
+        if acc.len() != 7 || obs.len() != 3 || net.len() % 2 != 0 {
             return Err(to_pyerr(py, AsmError::invalid("checkpoint", "malformed accuracy/observe/net", "a dict from save()")));
         }
         let sd: Bound<'_, PyDict> = get("stats")?.cast_into()?;
@@ -558,6 +572,7 @@ impl PySimulation {
                 force_tol: acc[3],
                 projection_tol: acc[4],
                 skin: acc[5],
+                solver_tol: acc[6],
                 solver,
             },
             observe: Observe { response_every: obs[0], pre_state_every: obs[1], fields_every: obs[2] },
@@ -666,6 +681,7 @@ fn flat2<'py>(py: Python<'py>, v: Vec<f64>, d: usize) -> PyResult<Bound<'py, PyA
 #[pymodule]
 fn _asm_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySimulation>()?;
+    m.add_function(wrap_pyfunction!(accuracy_preset, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
