@@ -159,8 +159,9 @@ class Simulation:
         accuracy: Accuracy | Preset | None = None,
         solver: Solver | None = None,
     ) -> Simulation:
-        """A sheared steady state prepared from a seeded random dilute start: compressed under
-        shear at a bounded rate to ``pressure`` (the run then stays at constant pressure) or
+        """A sheared steady state prepared from a seeded random start (a packing without
+        overlaps below jamming, relaxed by FIRE on soft overlaps; random sequential addition
+        for a dilute ``phi``): compressed under shear at a bounded rate to ``pressure`` (the run then stays at constant pressure) or
         to ``phi`` (then constant volume), then sheared by ``equilibration_strain``. The result
         has strain 0 and an empty event log. Same seed and build give the same state."""
         if dim not in (2, 3):

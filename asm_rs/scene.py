@@ -104,7 +104,7 @@ class EnsembleSpec:
 
 @dataclass(frozen=True)
 class Prepare:
-    """Preparation from a seeded random dilute start."""
+    """Preparation from a seeded random start below jamming (see ``Simulation.prepare``)."""
 
     #: strain sheared at the target before the run starts
     equilibration_strain: float = 1.0

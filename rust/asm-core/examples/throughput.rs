@@ -23,7 +23,8 @@ where
         sizes: Sizes::Bidisperse { ratio: 1.4 },
         target: Target::Pressure(p),
         seed,
-        equilibration_strain: 0.0,
+        // as examples/bench.py: 2D states sheared a little after the compression
+        equilibration_strain: if D == 2 { 0.05 } else { 0.0 },
         max_compression_rate: rate,
         ..PrepareParams::default()
     };
