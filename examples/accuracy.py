@@ -108,6 +108,36 @@ def measure(state: dict, knobs: dict, strain: float, samples: int) -> dict:
     )
 
 
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    """Time against the largest overlap and against the largest shift of a mean, one marker
+    per setting (legend below)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no plot (pip install -e .[plot])")
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2))
+    markers = "o^sDvP*Xh<>pd"
+    for ax, key, label in [(axes[0], "max_overlap", "largest overlap [diameters]"),
+                           (axes[1], "worst_shift_se", "largest shift of a mean from the tightest [standard errors]")]:
+        for m, row in enumerate(rows):
+            ax.scatter(float(row["wall_s"]), float(row[key]), marker=markers[m % len(markers)], s=45,
+                       label=row["setting"])
+        ax.set_xlabel("wall time of the window [s]")
+        ax.set_ylabel(label)
+        if key == "max_overlap":
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=5, fontsize=8, frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
+    fig.savefig(path, dpi=130)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dim", type=int, default=2)
@@ -162,31 +192,8 @@ def main() -> None:
     table = "\n".join(lines)
     (args.out / "accuracy.md").write_text(table + "\n")
     print(table)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib not installed: no plot (pip install -e .[plot])")
-        return
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, key, label in [(axes[0], "max_overlap", "largest overlap [diameters]"),
-                           (axes[1], "worst_shift_se", "largest shift of a mean [standard errors]")]:
-        for row in rows:
-            y = max(row[key], 1e-17) if key == "max_overlap" else row[key]
-            ax.scatter(row["wall_s"], y, s=25)
-            ax.annotate(row["setting"], (row["wall_s"], y), fontsize=7, xytext=(3, 3),
-                        textcoords="offset points")
-        ax.set_xlabel("wall time of the window [s]")
-        ax.set_ylabel(label)
-        if key == "max_overlap":
-            ax.set_yscale("symlog", linthresh=1e-16)
-        ax.grid(alpha=0.3)
-    fig.suptitle(f"accuracy against time: D={args.dim}, N={args.n}, p={args.pressure:g}, "
-                 f"{args.strain} strain from one state")
-    fig.tight_layout()
-    fig.savefig(args.out / "pareto.png", dpi=130)
+    plot(rows, args.out / "pareto.png",
+         f"accuracy against time: D={args.dim}, N={args.n}, p={args.pressure:g}, {args.strain} strain from one state")
     print(f"wrote {args.out}/accuracy.md, accuracy.csv, pareto.png in {time.perf_counter() - t0:.0f} s")
 
 

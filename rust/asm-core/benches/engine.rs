@@ -5,7 +5,7 @@
 //! `-- 2d_n1024`, to run one state). States are recorded by the throughput example.
 use asm_core::solver::NMatrix;
 use asm_core::{BroadPhase, Configuration, Dim, Ensemble, Accuracy, Simulation, SolverPolicy};
-use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, SamplingMode};
 use std::hint::black_box;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -49,7 +49,8 @@ where
         return;
     };
     let mut g = c.benchmark_group(name);
-    g.sample_size(20).measurement_time(Duration::from_secs(4)).warm_up_time(Duration::from_secs(1));
+    // flat sampling: the large states take up to seconds per iteration
+    g.sample_size(10).sampling_mode(SamplingMode::Flat).measurement_time(Duration::from_secs(3)).warm_up_time(Duration::from_secs(1));
     let flat: Vec<f64> = sim.positions().iter().flatten().cloned().collect();
     let bx = asm_core::LeBox { length: sim.box_length(), offset: sim.lees_edwards_offset() };
     g.bench_function("contact_detection_cells", |b| {
@@ -100,9 +101,15 @@ where
     for policy in SolverPolicy::ALL {
         let mut s = saved.clone();
         s.accuracy.solver = policy;
+        // warm: the copy resolves one collision first (its first factorisations), then the
+        // next collision is timed
         g.bench_function(format!("one_collision_{}", policy.name()), |b| {
             b.iter_batched(
-                || Simulation::<D>::restore(s.clone()).unwrap(),
+                || {
+                    let mut sim = Simulation::<D>::restore(s.clone()).unwrap();
+                    sim.next_collision(1.0).unwrap();
+                    sim
+                },
                 |mut sim| {
                     sim.next_collision(1.0).unwrap();
                     sim

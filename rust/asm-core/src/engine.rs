@@ -1107,7 +1107,7 @@ where
 
     /// One Heun step of size `dt` on the current network, projected onto the manifold.
     /// [`Attempt::Early`] when the Euler predictor already shows a crossing well inside the
-    /// step (see [`Simulation::first_crossing`]; the corrector is then skipped), and
+    /// step (see `first_crossing`; the corrector is then skipped), and
     /// [`Attempt::Unsolvable`] when the network cannot be held over the step (no forces solve
     /// it, or the projection stalls): a contact has to open within it.
     /// Without `early` the step is always completed.

@@ -42,15 +42,15 @@ impl Ensemble {
 pub struct Accuracy {
     /// Largest strain step between events.
     pub max_step: f64,
-    /// Largest non-affine displacement of any particle in one step [diameters].
+    /// Largest non-affine displacement of any particle in one step (in diameters).
     pub max_displacement: f64,
-    /// A collision is located when the gap of the approaching pair is within this [diameters].
+    /// A collision is located when the gap of the approaching pair is within this (in diameters).
     pub event_tol: f64,
     /// A contact opening is located when its force is within this times the mean force.
     pub force_tol: f64,
-    /// Contacts are projected back to touching until every |gap| is below this [diameters].
+    /// Contacts are projected back to touching until every |gap| is below this (in diameters).
     pub projection_tol: f64,
-    /// Neighbour-list skin [diameters].
+    /// Neighbour-list skin (in diameters).
     pub skin: f64,
     /// The force solves stop when the contact velocities vanish to this, relative to the
     /// terms of their sum (the affine rates and the forces).
