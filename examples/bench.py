@@ -80,7 +80,6 @@ def shear(st: dict, p: float, strain: float, solver: str) -> tuple[float, int, d
     sim = asm_rs.Simulation.from_state(st["positions"], st["radii"], st["box_length"],
                                        lees_edwards_offset=st["offset"], ensemble="pressure",
                                        pressure=p, max_compression_rate=10.0, solver=solver)
-    sim.set_observe()  # the default observables: the response at every collision
     s0 = sim.stats()
     t0 = time.perf_counter()
     sim.run(strain)

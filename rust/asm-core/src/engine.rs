@@ -1033,22 +1033,23 @@ where
                     self.factor(net, mask, &geo, self.epoch)
                 }
             };
-            let mut w = masked(&geo.r, 1.0);
             if stale {
                 self.lin.solve_stale(j, &mut lam);
-                if dilates {
-                    self.lin.solve_stale(j, &mut w);
-                }
             } else {
                 self.lin.solve(j, &mut lam, PCG_TOL);
-                if dilates {
-                    w = self.lin.solve_r(j, &w, PCG_TOL);
-                }
             }
             if dilates {
                 // Sherman–Morrison for the rank-one term r rᵀ/c
+                let rm = masked(&geo.r, 1.0);
+                let w = if stale {
+                    let mut w = rm.clone();
+                    self.lin.solve_stale(j, &mut w);
+                    w
+                } else {
+                    self.lin.solve_r(j, &rm, PCG_TOL)
+                };
                 let dot = |a: &[f64]| -> f64 { (0..net.len()).filter(|&c| mask[c]).map(|c| geo.r[c] * a[c]).sum() };
-                let c = dot(&masked(&geo.r, 1.0));
+                let c = dot(&rm);
                 let coef = dot(&lam) / (c + dot(&w));
                 lam.iter_mut().zip(&w).for_each(|(l, w)| *l -= coef * w);
                 let eps = dot(&lam) / c;
@@ -1385,8 +1386,7 @@ where
         let free1 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
         if opening.is_empty() && !self.has_collision(&free1) {
             self.approach = Some((dt, free0));
-        }
-        if !opening.is_empty() || self.has_collision(&free1) {
+        } else {
             self.resolve_events(&opening)?;
         }
         Ok(())
@@ -1573,9 +1573,6 @@ fn subset(geo: &Geometry, idx: &[usize], d: usize) -> Geometry {
     g
 }
 
-/// First time in (0, dt] at which the cubic Hermite interpolant of a gap (values `h0`, `h1`,
-/// slopes `d0`, `d1` at the ends) falls below `level` (h0 > level > h1 assumed; falls back to
-/// the secant).
 /// When a free pair at gap `h`, closing at rate `-d`, is predicted to reach the gap `level`:
 /// linearly, or, given its gap and rate `before` = (h, d, T) one step of length T earlier, along
 /// the cubic through both ends (the quadratic root refined by Newton). A closing pair is not
@@ -1615,6 +1612,9 @@ fn predicted_contact(h: f64, d: f64, before: Option<(f64, f64, f64)>, level: f64
     t.min(2.0 * t_lin)
 }
 
+/// First time in (0, dt] at which the cubic Hermite interpolant of a gap (values `h0`, `h1`,
+/// slopes `d0`, `d1` at the ends) falls below `level` (h0 > level > h1 assumed; falls back to
+/// the secant).
 fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64, level: f64) -> f64 {
     let p = |s: f64| {
         let s2 = s * s;
