@@ -65,6 +65,7 @@ EVENT_SCHEMA = pa.schema(
         ("omega_v", pa.float64()),
         ("omega_c", pa.float64()),
         ("delta_sigma", pa.float64()),
+        ("singular", pa.bool_()),
         ("n_opened", pa.int64()),
         ("f_open", pa.list_(pa.float64())),
     ]
@@ -304,7 +305,9 @@ class Simulation:
     def events(self) -> pa.Table:
         """One row per event so far: ``kind`` ("collision" or "opening"), ``strain``, the pair
         ``i``, ``k`` and, for collisions (null for openings), ``v_coll`` (negative:
-        approaching), ``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma``, ``n_opened`` and
+        approaching), ``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma`` (null when not
+        computed, see :meth:`set_observe`, or when ``singular``), ``singular`` (the collision
+        closes a state of self-stress, so its linear response does not exist), ``n_opened`` and
         ``f_open`` (forces of the opened contacts just before the collision)."""
         c = self._sim.event_columns()
         coll = c["is_collision"]
@@ -316,8 +319,9 @@ class Simulation:
             "i": pa.array(c["i"]),
             "k": pa.array(c["k"]),
         }
-        for name in ("v_coll", "f_coll", "omega_v", "omega_c", "delta_sigma", "n_opened"):
-            cols[name] = pa.array(c[name], mask=mask)
+        for name in ("v_coll", "f_coll", "omega_v", "omega_c", "delta_sigma", "singular", "n_opened"):
+            values = c[name]
+            cols[name] = pa.array(values, mask=mask | np.isnan(values) if values.dtype.kind == "f" else mask)
         cols["f_open"] = pa.array([v if is_c else None for v, is_c in zip(c["f_open"], coll)], pa.list_(pa.float64()))
         return pa.Table.from_pydict(cols, schema=EVENT_SCHEMA)
 
@@ -334,8 +338,8 @@ class Simulation:
 
     def set_observe(self, *, response_every: int = 1, pre_state_every: int = 0, fields_every: int = 0) -> Simulation:
         """What to compute at collisions from now on, each at every k-th collision (0: never):
-        the linear response (``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma``; NaN when
-        not computed), the state just before the collision, and the response fields Δf, ΔV
+        the linear response (``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma``; null in
+        :meth:`events` when not computed), the state just before the collision, and the response fields Δf, ΔV
         with the configuration. Unrequested ones cost nothing. Returns ``self``."""
         for name, v in (("response_every", response_every), ("pre_state_every", pre_state_every),
                         ("fields_every", fields_every)):

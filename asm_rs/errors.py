@@ -18,7 +18,9 @@ class OverlapError(InputError):
 
 
 class UnreachableError(InputError):
-    """A requested packing fraction lies beyond jamming for this preparation."""
+    """A requested target cannot be reached: a packing fraction beyond jamming, or a pressure
+    that a system this small cannot carry (its box would shrink below the smallest side the
+    neighbour search allows)."""
 
 
 class NumericalError(AsmError, RuntimeError):

@@ -266,7 +266,8 @@ class _Run:
         }
         if o.response:
             for name in ("f_coll", "omega_v", "omega_c", "delta_sigma"):
-                d[name] = col(name)
+                d[name] = pa.array(np.asarray(c[name])[sel], from_pandas=True)  # NaN (singular) -> null
+            d["singular"] = col("singular")
         d["n_opened"] = col("n_opened")
         d["open_i"] = lists("open_i", pa.int64())
         d["open_k"] = lists("open_k", pa.int64())

@@ -53,6 +53,10 @@ pub struct Event {
     pub omega_c: f64,
     /// Jump of the shear stress in the linear response, $-\langle\gamma|\Delta f\rangle/\Omega$.
     pub delta_sigma: f64,
+    /// The collision closes a state of self-stress: $e_\alpha$ is not in the range of $N_a$,
+    /// so the linear response does not exist (f_coll, Ω_v, Ω_c and Δσ are NaN). Detected as
+    /// $\rho\,\Omega_v >$ [`SINGULAR_RESPONSE`] with the solves' shift ρ.
+    pub singular: bool,
     /// Contacts opened by this collision: (i, k, force just before the collision).
     pub opened: Vec<(u32, u32, f64)>,
     /// The state just before the collision, if asked for.
@@ -88,6 +92,8 @@ pub struct Stats {
     pub prox_steps: u64,
     /// Linear responses computed at collisions.
     pub responses: u64,
+    /// Of these, responses that do not exist (the collision closes a state of self-stress).
+    pub singular_responses: u64,
     /// Pre-collision states computed.
     pub pre_states: u64,
     /// Response fields computed.
@@ -140,6 +146,10 @@ struct NeighbourList<const D: usize> {
 
 /// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
 const PROX_SHIFT: f64 = 1e-12;
+/// A response with $\rho\,\Omega_v$ above this is singular: the shift ρ, not N_a, sets at
+/// least this fraction of it. A regular N_a has $\rho\,\Omega_v \le \rho/\lambda_{min}$,
+/// which is below 1e-6 for every λ_min above 1e-6 (at p = 1e5, λ_min is of order 1e-3).
+pub const SINGULAR_RESPONSE: f64 = 1e-6;
 /// Proximal steps allowed per solve before the forces are declared divergent.
 const MAX_PROX: usize = 200;
 
@@ -1096,10 +1106,9 @@ where
         for &(i, k, h0, hd0) in free0 {
             let d = Self::separation(pos, bx, i, k);
             let h1 = d.norm() - self.radii[i as usize] - self.radii[k as usize];
-            if h1 < -eh && h1 < h0 {
+            let level = crossing_level(h0, eh);
+            if h1 < -eh && h1 < level {
                 let hd1 = self.radial_velocity(&d, vna, kappa, i, k);
-                // aim inside the tolerance band, below any round-off overlap already there
-                let level = 0.5 * (h0.min(0.0) - eh);
                 t_est = t_est.min(hermite_first_root(h0, hd0, h1, hd1, dt, level));
             }
         }
@@ -1317,7 +1326,7 @@ where
                 let x = list.binary_search_by(|e| (e.0, e.1).cmp(&(i, k))).ok()?;
                 Some((list[x].2, list[x].3, *t))
             });
-            dt = dt.min(predicted_contact(h, hd, before, -0.5 * eh));
+            dt = dt.min(predicted_contact(h, hd, before, crossing_level(h, eh)));
         }
         let dt_floor = 1e-15 * (1.0 + self.strain.abs());
         dt = dt.max(dt_floor);
@@ -1364,6 +1373,11 @@ where
             let t_new = t_est.min(0.9 * dt).max(dt_floor);
             dt = if tries % 4 == 0 { 0.5 * dt } else { t_new }.max(dt_floor);
         };
+        // the neighbour search needs the box wider than twice the cut-off; a box compressing
+        // past that has too few particles to jam at the target (the state is kept as it was)
+        if trial.bx.length <= 2.0 * r_cut {
+            return Err(AsmError::BoxTooSmall { strain: self.strain, length: trial.bx.length, min: 2.0 * r_cut });
+        }
         // accept; contacts whose force came down to zero open
         let opening: Vec<usize> = (0..self.net.len())
             .filter(|&c| {
@@ -1408,9 +1422,11 @@ where
     /// A free pair at (or within the tolerance of) contact and approaching faster than
     /// round-off. (A pair that has just opened sits at a round-off gap with a round-off
     /// rate of either sign; it is not a collision. If it does approach, its rate grows past
-    /// `vtol` or its gap past the event tolerance, and it collides then.)
+    /// `vtol` or its gap past the event tolerance, and it collides then.) A pair overlapping by
+    /// more than the event tolerance collides however slowly it approaches.
     fn is_colliding(&self, h: f64, hd: f64, vtol: f64) -> bool {
-        h < self.acc.event_tol * self.mean_diameter && hd < -vtol
+        let eh = self.acc.event_tol * self.mean_diameter;
+        h < eh && (hd < -vtol || (h < -eh && hd < 0.0))
     }
 
     fn has_collision(&self, free: &[(u32, u32, f64, f64)]) -> bool {
@@ -1449,6 +1465,7 @@ where
                     omega_v: f64::NAN,
                     omega_c: f64::NAN,
                     delta_sigma: f64::NAN,
+                    singular: false,
                     opened: Vec::new(),
                     pre: None,
                     fields: None,
@@ -1501,6 +1518,7 @@ where
         let want_fields = Observe::due(self.observe.fields_every, index);
         let (mut f_coll, mut omega_v, mut omega_c, mut delta_sigma) = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
         let mut fields = None;
+        let mut singular = false;
         if Observe::due(self.observe.response_every, index) || want_fields {
             // linear response on the network with every old contact kept (DESIGN §2)
             let geo = self.geometry(&self.pos, self.bx, &cand);
@@ -1509,10 +1527,15 @@ where
             let x = self.solve_refined(&cand, &geo, &e);
             self.stats.responses += 1;
             omega_v = x[at];
+            singular = PROX_SHIFT * omega_v > SINGULAR_RESPONSE;
+            self.stats.singular_responses += singular as u64;
             let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
             f_coll = df[at];
             omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
             delta_sigma = -geo.gamma.iter().zip(&df).map(|(g, d)| g * d).sum::<f64>() / self.volume();
+            if singular {
+                (f_coll, omega_v, omega_c, delta_sigma) = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
+            }
             if want_fields {
                 self.stats.fields += 1;
                 let dv = self.vna_of(&cand, &geo.normals, &df);
@@ -1554,6 +1577,7 @@ where
             omega_v,
             omega_c,
             delta_sigma,
+            singular,
             opened,
             pre,
             fields,
@@ -1571,6 +1595,18 @@ fn subset(geo: &Geometry, idx: &[usize], d: usize) -> Geometry {
         g.gap.push(geo.gap[c]);
     }
     g
+}
+
+/// The gap at which a free pair now at gap `h` counts as crossing into contact: inside the
+/// tolerance band, below any round-off overlap already there; a pair already deeper than half
+/// the band (it approaches slower than the solves resolve, or its collision was refused at
+/// zero force) one band further down, so that it does not pin the step at its floor.
+fn crossing_level(h: f64, eh: f64) -> f64 {
+    if h > -0.5 * eh {
+        0.5 * (h.min(0.0) - eh)
+    } else {
+        h - eh
+    }
 }
 
 /// When a free pair at gap `h`, closing at rate `-d`, is predicted to reach the gap `level`:

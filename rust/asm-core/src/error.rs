@@ -32,6 +32,16 @@ pub enum AsmError {
         /// Packing fraction at which compression stalled.
         reached: f64,
     },
+    /// At constant pressure the box compressed to the smallest side the neighbour search
+    /// allows before the particles carried the target pressure: too few particles to jam there.
+    BoxTooSmall {
+        /// Strain at which it happened (the state is the last one before it).
+        strain: f64,
+        /// Box side reached.
+        length: f64,
+        /// Smallest side allowed.
+        min: f64,
+    },
     /// A numerical step could not be completed to the requested accuracy.
     Numerical {
         /// Strain at which it happened.
@@ -71,6 +81,13 @@ impl fmt::Display for AsmError {
                 f,
                 "phi = {target}: cannot be reached, compression jammed at phi = {reached:.6}; \
                  allowed is a packing fraction below jamming"
+            ),
+            AsmError::BoxTooSmall { strain, length, min } => write!(
+                f,
+                "box_length = {length:.6} at strain {strain:.6}: the box compressed to the smallest \
+                 side the neighbour search allows before the particles carried the target pressure \
+                 (too few particles to jam there); allowed is box_length > {min:.6} (twice the \
+                 largest diameter plus the skin): use more particles or a smaller skin"
             ),
             AsmError::Numerical { strain, what } => {
                 write!(f, "numerical failure at strain {strain:.9}: {what}")

@@ -13,7 +13,7 @@ pub mod record;
 pub mod solver;
 
 pub use broadphase::{BroadPhase, Dim, LeBox};
-pub use engine::{Event, EventKind, SavedState, Simulation, Stats};
+pub use engine::{Event, EventKind, SavedState, Simulation, Stats, SINGULAR_RESPONSE};
 pub use observe::{rattlers, Fields, Observe, PreState};
 pub use error::{AsmError, Result};
 pub use params::{Accuracy, Ensemble};

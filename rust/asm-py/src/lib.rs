@@ -15,7 +15,7 @@ fn to_pyerr(py: Python<'_>, e: AsmError) -> PyErr {
     let name = match &e {
         AsmError::InvalidInput { .. } => "InputError",
         AsmError::Overlap { .. } => "OverlapError",
-        AsmError::PackingFractionUnreachable { .. } => "UnreachableError",
+        AsmError::PackingFractionUnreachable { .. } | AsmError::BoxTooSmall { .. } => "UnreachableError",
         AsmError::Numerical { .. } => "NumericalError",
         _ => "AsmError",
     };
@@ -555,6 +555,7 @@ impl PySimulation {
             pcg_iterations: stat("pcg_iterations")?,
             prox_steps: stat("prox_steps")?,
             responses: stat("responses")?,
+            singular_responses: stat("singular_responses")?,
             pre_states: stat("pre_states")?,
             fields: stat("fields")?,
         };
@@ -611,6 +612,7 @@ fn stats_dict<'py>(py: Python<'py>, s: Stats) -> PyResult<Bound<'py, PyDict>> {
     d.set_item("pcg_iterations", s.pcg_iterations)?;
     d.set_item("prox_steps", s.prox_steps)?;
     d.set_item("responses", s.responses)?;
+    d.set_item("singular_responses", s.singular_responses)?;
     d.set_item("pre_states", s.pre_states)?;
     d.set_item("fields", s.fields)?;
     Ok(d)
@@ -632,6 +634,7 @@ fn event_dict<'py>(py: Python<'py>, ev: &[Event], dim: usize) -> PyResult<Bound<
     d.set_item("omega_v", col(&|e| e.omega_v))?;
     d.set_item("omega_c", col(&|e| e.omega_c))?;
     d.set_item("delta_sigma", col(&|e| e.delta_sigma))?;
+    d.set_item("singular", PyArray1::from_vec(py, ev.iter().map(|e| e.singular).collect()))?;
     d.set_item("n_opened", icol(&|e| e.opened.len() as i64))?;
     let f_open: Vec<Vec<f64>> = ev.iter().map(|e| e.opened.iter().map(|o| o.2).collect()).collect();
     d.set_item("f_open", f_open)?;

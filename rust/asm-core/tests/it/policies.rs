@@ -32,11 +32,11 @@ where
         .collect()
 }
 
-/// Largest differences from the baseline: (trajectory, observables, near-singular
-/// observables). Trajectory: event strains, positions [diameters] and forces / p, absolute.
-/// Observables: v_coll, f_coll, Ω_v, Ω_c, relative. Near-singular: the same where Ω_v > 1e6,
-/// a response along an almost-null direction of N (of order 1/ρ, ill-conditioned).
-fn same_trajectory<const D: usize>(n: usize, p: f64, strain: f64, tol: [f64; 3])
+/// Largest differences from the baseline: (trajectory, observables). Trajectory: event
+/// strains, positions [diameters] and forces / p, absolute. Observables: v_coll, f_coll, Ω_v,
+/// Ω_c, relative, of the collisions whose response exists; both policies must flag the same
+/// collisions as singular (closing a state of self-stress).
+fn same_trajectory<const D: usize>(n: usize, p: f64, strain: f64, tol: [f64; 2])
 where
     asm_core::Dim<D>: asm_core::BroadPhase,
 {
@@ -46,14 +46,15 @@ where
     for (policy, sim) in &runs[1..] {
         let (ea, eb) = (base.events(), sim.events());
         assert_eq!(ea.len(), eb.len(), "{policy:?}: number of events");
-        let mut worst = [0.0f64; 3];
+        let mut worst = [0.0f64; 2];
         for (x, y) in ea.iter().zip(eb) {
             assert_eq!((x.kind, x.i, x.k), (y.kind, y.i, y.k), "{policy:?}: event {}", x.id);
             worst[0] = worst[0].max((x.strain - y.strain).abs());
             if x.kind == EventKind::Collision {
-                let w = if x.omega_v > 1e6 { 2 } else { 1 };
-                for (a, b) in [(x.v_coll, y.v_coll), (x.f_coll, y.f_coll), (x.omega_v, y.omega_v), (x.omega_c, y.omega_c)] {
-                    worst[w] = worst[w].max((a - b).abs() / a.abs());
+                assert_eq!(x.singular, y.singular, "{policy:?}: singular flag of event {}", x.id);
+                let pairs = [(x.v_coll, y.v_coll), (x.f_coll, y.f_coll), (x.omega_v, y.omega_v), (x.omega_c, y.omega_c)];
+                for (a, b) in if x.singular { &pairs[..1] } else { &pairs[..] } {
+                    worst[1] = worst[1].max((a - b).abs() / a.abs());
                 }
             }
         }
@@ -67,8 +68,11 @@ where
         for (a, b) in base.forces().iter().zip(sim.forces()) {
             worst[0] = worst[0].max((a - b).abs() / p);
         }
-        eprintln!("D={D} {policy:?} vs refactor: trajectory {:.1e}, observables {:.1e}, near-singular {:.1e}", worst[0], worst[1], worst[2]);
-        for x in 0..3 {
+        eprintln!(
+            "D={D} {policy:?} vs refactor: trajectory {:.1e}, observables {:.1e}, singular responses {}",
+            worst[0], worst[1], sim.stats().singular_responses
+        );
+        for x in 0..2 {
             assert!(worst[x] <= tol[x], "{policy:?}: differences {worst:?} exceed {tol:?}");
         }
     }
@@ -76,10 +80,10 @@ where
 
 #[test]
 fn policies_agree_2d() {
-    same_trajectory::<2>(64, 100.0, 0.05, [1e-8, 1e-5, 1e-2]);
+    same_trajectory::<2>(64, 100.0, 0.05, [1e-8, 1e-5]);
 }
 
 #[test]
 fn policies_agree_3d() {
-    same_trajectory::<3>(64, 100.0, 0.01, [1e-8, 1e-5, 1e-2]);
+    same_trajectory::<3>(64, 100.0, 0.01, [1e-8, 1e-5]);
 }

@@ -1,0 +1,416 @@
+"""Hard cases: each test asserts the physics of a state the engine finds hard, against the
+dense reference (tests/dense.py) or a closed form, not just that nothing crashed.
+
+The common check, :func:`assert_physical`, holds every state to the model: finite numbers;
+no pair overlapping beyond round-off (all pairs, dense); every contact touching; f ≥ 0 and
+complementarity (contact velocities w = Nf + γ + κr ≥ 0, f·w = 0); the non-affine
+velocities equal to the unique QP solution of the dense reference (unique even where forces
+are not); power balance Σ|V_na|² = −⟨f|γ + κr⟩; and the pressure target when the dilation
+rate is not at its cap.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+import asm_rs
+import dense
+
+OVERLAP_TOL = 1e-9  # [sum of radii]; the engine's projection holds 1e-13 (README)
+
+
+def assert_physical(sim: asm_rs.Simulation, *, max_rate: float = 0.1, vtol: float = 1e-8) -> dict:
+    """Checks one state against the model and returns its snapshot.
+
+    The KKT conditions of the ASM's QP (min ½|u|² [+ p*·κ] over u [and κ] with S u + γ + κr
+    ≥ 0 on every touching pair) are checked with the engine's forces on all touching pairs:
+    the QP is convex and strictly convex in u, so they certify that the engine's velocities
+    are its unique solution. Where the dense NNLS reference can solve the state, its
+    velocities are compared as well; it cannot when a loaded state of self-stress wraps the
+    box (then γ + κr is in the range of S only through κ's round-off)."""
+    s = dense.snapshot(sim)
+    for key in ("positions", "forces", "velocities", "nonaffine"):
+        assert np.all(np.isfinite(s[key])), key
+    for key in ("pressure", "shear_stress", "kappa", "box_length", "offset"):
+        assert math.isfinite(s[key]), key
+    R, a, L, off = s["positions"], s["radii"], s["box_length"], s["offset"]
+    assert dense.min_relative_gap(R, a, L, off) >= -OVERLAP_TOL
+    c = s["contacts"]
+    _, gaps, sig = dense.pair_gaps(R, a, L, off, c)
+    assert np.all(np.abs(gaps) <= 1e-8 * sig)
+    assert np.all(s["forces"] >= 0.0)
+    # every touching pair, with the engine's force (0 where it has no contact)
+    keys, f, _ = dense.aligned_forces(c, s["forces"], dense.touching_pairs(R, a, L, off),
+                                      np.zeros(len(dense.touching_pairs(R, a, L, off))))
+    pairs = np.array(keys, dtype=np.int64).reshape(-1, 2)
+    S, _, r, gamma = dense.build_S(R, a, L, off, pairs)
+    u = s["nonaffine"].ravel()
+    np.testing.assert_allclose(u, S.T @ f, rtol=0, atol=1e-10 * (np.abs(u).max(initial=0.0) + 1e-300))
+    sv = S @ u
+    w = sv + gamma + s["kappa"] * r
+    # the solves hold w to solver_tol (1e-14) of the terms of that sum, which near jamming
+    # are ~p times larger than w's natural scale |γ| (README, "LCP")
+    terms = np.abs(sv) + np.abs(gamma) + np.abs(s["kappa"] * r)
+    wscale = terms.max(initial=0.0) + 1e-300
+    assert np.all(w >= -vtol * wscale), "a touching pair closes"
+    assert np.all(np.abs(f * w) <= vtol * wscale * (np.abs(f).max(initial=0.0) + 1e-300))
+    if s["ensemble"] == "pressure" and s["kappa"] > -0.999 * max_rate:
+        assert s["pressure"] == pytest.approx(s["target_pressure"], rel=1e-8)
+    # power balance: Σ|V_na|² = −⟨f|γ + κr⟩ up to ⟨f|w⟩
+    power = float(u @ u)
+    work = -float(f @ (gamma + s["kappa"] * r))
+    assert abs(power - work) <= 1e-10 * float(f @ terms) + 1e-300
+    try:
+        st = dense.solve_state(R, a, L, off, kappa=s["kappa"])
+    except dense.LCPError:
+        s["dense_solved"] = False
+    else:
+        s["dense_solved"] = True
+        vscale = np.abs(st["V_na"]).max(initial=0.0) + 1e-300
+        np.testing.assert_allclose(s["nonaffine"], st["V_na"], rtol=0, atol=vtol * vscale)
+    return s
+
+
+def collisions(sim: asm_rs.Simulation) -> list[dict]:
+    return [e for e in sim.events().to_pylist() if e["kind"] == "collision"]
+
+
+def assert_events_finite(sim: asm_rs.Simulation) -> int:
+    """Every collision approaches (v_coll < 0); a regular response has f_coll > 0, Ω_v > 0,
+    Ω_c ≥ 1; a singular one has none (null), and the counter counts exactly these."""
+    ev = collisions(sim)
+    n_singular = 0
+    for e in ev:
+        assert e["v_coll"] < 0 and math.isfinite(e["v_coll"])
+        if e["singular"]:
+            n_singular += 1
+            assert e["f_coll"] is None and e["omega_v"] is None and e["omega_c"] is None
+        else:
+            assert e["omega_v"] > 0 and math.isfinite(e["omega_v"])
+            assert e["f_coll"] == pytest.approx(-e["omega_v"] * e["v_coll"], rel=1e-12)
+            assert e["omega_c"] >= 1.0 - 1e-12
+    return n_singular
+
+
+# --------------------------------------------------------------------------
+# near jamming
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dim, phi_max", [(2, 0.86), (3, 0.66)])
+def test_near_jamming_p_1e4_and_1e5(dim, phi_max):
+    """At p = 1e4 and 1e5 the packing sits at jamming to 1/p; N's condition number is
+    ≳ 1e4 there, and every sampled state still solves the model exactly."""
+    phis = []
+    for p in (1e4, 1e5):
+        sim = asm_rs.Simulation.prepare(dim=dim, n=64, pressure=p, seed=3, equilibration_strain=0.01)
+        for _ in range(3):
+            sim.run(3e-3)
+            s = assert_physical(sim)
+            assert_events_finite(sim)
+        assert len(collisions(sim)) > 10
+        phis.append(s["packing_fraction"])
+        assert s["packing_fraction"] < phi_max
+        # the conditioning is the hard part: smallest nonzero eigenvalue of N
+        S = s["constraint_matrix"].toarray()
+        ev = np.linalg.eigvalsh(S @ S.T)
+        assert ev.max() / ev[ev > 1e-10].min() > 1e2
+    # at jamming φ moves by O(1/p) between the two pressures
+    assert abs(phis[1] - phis[0]) < 5e-3
+
+
+# --------------------------------------------------------------------------
+# singular N: states of self-stress
+# --------------------------------------------------------------------------
+
+
+def hex_patch(L: float) -> tuple[np.ndarray, np.ndarray]:
+    """Seven touching unit disks, a centre and its six neighbours: 12 contacts on 14 − 3
+    degrees of freedom, one state of self-stress."""
+    t = np.arange(6) * np.pi / 3 + 0.1
+    R = np.vstack([[0.0, 0.0], np.c_[np.cos(t), np.sin(t)]])
+    return R + L / 2, np.full(7, 0.5)
+
+
+def cuboctahedron(L: float) -> tuple[np.ndarray, np.ndarray]:
+    """Thirteen touching unit spheres, a centre and its 12 FCC neighbours: 36 contacts on
+    39 − 6 degrees of freedom."""
+    shell = []
+    for i, j in itertools.combinations(range(3), 2):
+        for si, sj in itertools.product((1.0, -1.0), repeat=2):
+            v = np.zeros(3)
+            v[i], v[j] = si, sj
+            shell.append(v / np.sqrt(2))
+    return np.vstack([np.zeros(3), shell]) + L / 2, np.full(13, 0.5)
+
+
+@pytest.mark.parametrize("build, n_contacts, n_self_stress", [(hex_patch, 12, 1), (cuboctahedron, 36, 4)])
+def test_over_constrained_cluster_under_compression(build, n_contacts, n_self_stress):
+    """A compressed crystalline cluster loads every contact: N is singular. Velocities are
+    the unique QP solution; the stresses are unique too (a self-stress that does not wrap the
+    box carries none), so they equal the dense reference's whatever the forces' null part."""
+    L = 20.0
+    R, a = build(L)
+    rate = 2.0  # above the largest shear rate of any contact: every contact is compressed
+    sim = asm_rs.Simulation.from_state(R, a, L, ensemble="pressure", pressure=1e6, max_compression_rate=rate)
+    for step in range(5):
+        if step:
+            sim.run(0.1)
+        s = assert_physical(sim, max_rate=rate)
+        assert len(s["contacts"]) == n_contacts and np.all(s["forces"] > 0)
+        S = s["constraint_matrix"].toarray()
+        assert scipy.linalg.null_space(S.T).shape[1] == n_self_stress
+        st = dense.solve_state(s["positions"], a, s["box_length"], s["offset"], kappa=s["kappa"])
+        assert s["pressure"] == pytest.approx(st["pressure"], rel=1e-12)
+        assert s["shear_stress"] == pytest.approx(st["shear_stress"], rel=1e-12)
+    # compressed as a rigid body: the box shrinks, the cluster does not
+    assert s["box_length"] < 0.75 * L
+    assert sim.stats()["collisions"] == 0
+
+
+def test_hexagonal_patch_sheared_at_constant_volume():
+    """The patch in plain shear: the contacts along the extensional axis open, the rest
+    rotate with the flow; every state on the way solves the model."""
+    L = 20.0
+    R, a = hex_patch(L)
+    sim = asm_rs.Simulation.from_state(R, a, L)
+    for _ in range(6):
+        assert_physical(sim)
+        sim.run(0.25)
+    assert_events_finite(sim)
+    assert any(e["kind"] == "opening" for e in sim.events().to_pylist())
+
+
+def test_monodisperse_2d_crystallises_and_counts_singular_collisions():
+    """Monodisperse disks order into hexagonal patches; collisions that close a state of
+    self-stress have no linear response and are flagged and counted, not logged as garbage."""
+    sim = asm_rs.Simulation.prepare(dim=2, n=64, pressure=100.0, sizes="monodisperse", seed=2,
+                                    equilibration_strain=0.05)
+    for _ in range(4):
+        sim.run(0.02)
+        assert_physical(sim)
+    n_singular = assert_events_finite(sim)
+    assert n_singular == sim.stats()["singular_responses"] > 0
+
+
+# --------------------------------------------------------------------------
+# simultaneous events
+# --------------------------------------------------------------------------
+
+
+def test_two_copies_of_a_pair_collide_at_the_same_strain():
+    """Two identical free pairs, one shifted along x: the flow treats them alike, so both
+    collide at the closed-form strain, one after the other at one strain."""
+    L = 20.0
+    sigma, dx0, dy = 1.0, -1.5, 0.8
+    base = np.array([[5.0, 5.0], [5.0 + dx0, 5.0 + dy]])
+    R = np.vstack([base, base + [10.0, 0.0]])
+    sim = asm_rs.Simulation.from_state(R, np.full(4, 0.5), L)
+    gamma_c = (np.sqrt(sigma**2 - dy**2) + dx0) / -dy
+    sim.run(gamma_c + 0.05)
+    ev = collisions(sim)
+    assert len(ev) == 2 and {frozenset((e["i"], e["k"])) for e in ev} == {frozenset((0, 1)), frozenset((2, 3))}
+    for e in ev:
+        assert e["strain"] == pytest.approx(abs(gamma_c), abs=1e-8)
+    assert ev[0]["v_coll"] == pytest.approx(ev[1]["v_coll"], rel=1e-9)
+    s = assert_physical(sim)
+    assert len(s["contacts"]) == 2
+    assert s["forces"][0] == pytest.approx(s["forces"][1], rel=1e-9)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_point_symmetric_three_body_collision(dim):
+    """A particle at the flow's centre line hit from both sides by mirror images (simple
+    shear is symmetric under R → −R): two collisions at one strain, coupled through the
+    middle particle, and a symmetric result (equal forces, the middle particle at rest)."""
+    L = 20.0
+    c = np.full(dim, L / 2)
+    d = np.zeros(dim)
+    d[0], d[1] = -1.6, 0.7
+    R = np.array([c, c + d, c - d])
+    sim = asm_rs.Simulation.from_state(R, np.full(3, 0.5), L)
+    sim.run(1.5)
+    ev = collisions(sim)
+    assert len(ev) == 2
+    assert ev[0]["strain"] == pytest.approx(ev[1]["strain"], abs=1e-8)
+    sim2 = asm_rs.Simulation.from_state(R, np.full(3, 0.5), L)
+    sim2.run(ev[0]["strain"] + 0.01)
+    s = assert_physical(sim2)
+    assert len(s["contacts"]) == 2
+    assert s["forces"][0] == pytest.approx(s["forces"][1], rel=1e-9)
+    # the centre particle sits where the flow vanishes relative to it: it stays at rest
+    # relative to the box's mid-plane (affine velocity there is L/2 x̂)
+    v0 = s["velocities"][0]
+    np.testing.assert_allclose(v0, np.eye(dim)[0] * (L / 2), atol=1e-9)
+
+
+# --------------------------------------------------------------------------
+# grazing collisions, and an opening exactly as another contact forms
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("eps", [1e-4, 1e-8, 1e-12])
+def test_grazing_collision_matches_closed_form(eps):
+    """A free pair whose impact parameter is σ(1 − ε): v_coll = −dy √(σ² − dy²)/σ → 0 like
+    √ε. The collision is found at its closed-form strain, or, once v_coll is below the
+    round-off of the velocities, the pair passes as a tangential touch; never an overlap."""
+    L = 20.0
+    sigma = 1.0
+    dy = sigma * (1.0 - eps)
+    dx0 = -2.0
+    R = np.array([[5.0, 5.0], [5.0 + dx0, 5.0 + dy]])
+    sim = asm_rs.Simulation.from_state(R, np.full(2, 0.5), L, accuracy={"max_step": 1e-3})
+    h = np.sqrt(sigma**2 - dy**2)
+    gamma_c = (-h - dx0) / dy
+    v_exp = -dy * h / sigma
+    # sample densely around the touch: no overlap at any sample
+    sim.run(gamma_c - 0.01)
+    for _ in range(20):
+        sim.run(0.001)
+        assert_physical(sim)
+    ev = collisions(sim)
+    if ev:
+        assert len(ev) == 1
+        assert ev[0]["strain"] == pytest.approx(gamma_c, abs=1e-6)
+        assert ev[0]["v_coll"] == pytest.approx(v_exp, rel=1e-3, abs=1e-10)
+        assert ev[0]["f_coll"] == pytest.approx(-v_exp / 2, rel=1e-3, abs=1e-10)
+    else:
+        assert abs(v_exp) < 1e-5
+
+
+def test_contact_opens_exactly_as_another_forms():
+    """Pair A touches and opens at γ = −cot θ0; pair B, far away, is placed to collide at
+    that same strain. Both events land at the closed-form strain."""
+    L = 20.0
+    theta0 = 2.6
+    gamma_open = -1.0 / np.tan(theta0)
+    dy = 0.8
+    dx0 = -np.sqrt(1.0 - dy**2) - dy * gamma_open  # B collides at γ = gamma_open
+    pa = np.array([[5.0, 5.0], [5.0 + np.cos(theta0), 5.0 + np.sin(theta0)]])
+    pb = np.array([[14.0, 14.0], [14.0 + dx0, 14.0 + dy]])
+    # Heun's error is O(max_step²): the closed-form strains at 1e-8 need a small step
+    sim = asm_rs.Simulation.from_state(np.vstack([pa, pb]), np.full(4, 0.5), L, accuracy={"max_step": 1e-4})
+    assert_physical(sim)
+    sim.run(gamma_open + 0.02)
+    ev = sim.events().to_pylist()
+    kinds = {(e["kind"], frozenset((e["i"], e["k"]))) for e in ev}
+    assert ("opening", frozenset((0, 1))) in kinds and ("collision", frozenset((2, 3))) in kinds
+    for e in ev:
+        assert e["strain"] == pytest.approx(gamma_open, abs=1e-8)
+    s = assert_physical(sim)
+    assert [tuple(sorted(p)) for p in s["contacts"].tolist()] == [(2, 3)]
+
+
+# --------------------------------------------------------------------------
+# sizes, tiny and dilute systems, rattlers
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_extreme_polydispersity_ratio_10(dim):
+    """Diameter ratio 10: the small particles rattle in the cages of the large ones. Rattlers
+    (zero contacts) move with the flow exactly; the rest solves the model."""
+    sim = asm_rs.Simulation.prepare(dim=dim, n=64, pressure=100.0, sizes="polydisperse", size_ratio=10.0,
+                                    seed=4, equilibration_strain=0.05)
+    a = sim.radii
+    assert a.max() / a.min() > 5
+    for _ in range(3):
+        sim.run(0.01)
+        s = assert_physical(sim)
+        touched = np.zeros(sim.n, bool)
+        touched[s["contacts"].ravel()] = True
+        assert np.all(s["nonaffine"][~touched] == 0.0)
+    assert_events_finite(sim)
+
+
+@pytest.mark.parametrize("dim, n", [(2, 2), (2, 3), (3, 2), (3, 3), (2, 8)])
+def test_tiny_systems_cannot_carry_pressure(dim, n):
+    """Too few particles to jam in a box the neighbour search allows: a prompt
+    UnreachableError that names box_length and what is allowed (before: minutes of ever
+    smaller steps, or a NumericalError after a strain of 345)."""
+    with pytest.raises(asm_rs.UnreachableError, match=r"box_length = .*allowed is box_length > "):
+        asm_rs.Simulation.prepare(dim=dim, n=n, pressure=100.0, seed=1)
+
+
+def test_tiny_system_stops_with_its_state_intact():
+    """A pair at constant pressure compresses its box to the smallest allowed side and
+    stops; the state is the last valid one and the simulation still answers."""
+    sim = asm_rs.Simulation.from_state(np.array([[1.0, 1.0], [4.0, 3.0]]), np.full(2, 0.5), 8.0,
+                                       ensemble="pressure", pressure=10.0, max_compression_rate=1.0)
+    with pytest.raises(asm_rs.UnreachableError):
+        sim.run(10.0)
+    assert 0 < sim.strain < 10.0
+    assert sim.box_length > 2 * (2 * 0.5 + 0.3)
+    assert_physical(sim)
+    assert sim.n_events == 0 or all(np.isfinite(e["strain"]) for e in sim.events().to_pylist())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_dilute_start_without_contacts_moves_affinely(dim):
+    """A dilute configuration with no contact: no forces, zero stresses, the particles move
+    exactly with the flow until the first collision."""
+    rng = np.random.default_rng(7)
+    L, n = 30.0, 12
+    while True:
+        R = rng.uniform(0, L, size=(n, dim))
+        if dense.min_relative_gap(R, np.full(n, 0.5), L, 0.0) > 0.5:
+            break
+    sim = asm_rs.Simulation.from_state(R, np.full(n, 0.5), L)
+    s = assert_physical(sim)
+    assert len(s["contacts"]) == 0 and s["pressure"] == 0.0 and s["shear_stress"] == 0.0
+    np.testing.assert_array_equal(s["nonaffine"], 0.0)
+    sim.run(2.0)
+    assert_physical(sim)
+    first = min((e["strain"] for e in collisions(sim)), default=np.inf)
+    probe = asm_rs.Simulation.from_state(R, np.full(n, 0.5), L)
+    probe.run(min(first, 2.0) * 0.99)
+    drift = dense.min_image(probe.positions - R, L, probe.lees_edwards_offset)
+    expected = np.zeros_like(R)
+    expected[:, 0] = R[:, 1] * probe.strain
+    np.testing.assert_allclose(drift, dense.min_image(expected, L, probe.lees_edwards_offset), atol=1e-9)
+
+
+def test_free_particles_and_rattlers_in_a_packing():
+    """In a jammed packing: particles without contacts have V_na = 0 exactly, and the
+    engine's rattler count is the recursive removal of particles with < D + 1 contacts."""
+    sim = asm_rs.Simulation.prepare(dim=2, n=128, pressure=10.0, seed=8, equilibration_strain=0.1)
+    sim.run(0.02)
+    s = assert_physical(sim)
+    deg = np.bincount(s["contacts"].ravel(), minlength=sim.n)
+    np.testing.assert_array_equal(s["nonaffine"][deg == 0], 0.0)
+    # the recursive removal of DESIGN §6, densely
+    alive = np.ones(sim.n, bool)
+    while True:
+        live = s["contacts"][alive[s["contacts"]].all(axis=1)]
+        drop = alive & (np.bincount(live.ravel(), minlength=sim.n) < 3)
+        if not drop.any():
+            break
+        alive &= ~drop
+    np.testing.assert_array_equal(sim.rattlers(), ~alive)
+    assert 0 < (~alive).sum() < sim.n and (deg == 0).sum() <= (~alive).sum()
+
+
+# --------------------------------------------------------------------------
+# long runs
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_ten_strain_units_without_drift():
+    """2D N = 64 at p = 100 for 10 strain units (the Lees–Edwards offset wraps ten times):
+    contact distances stay at contact to 1e-12 and nothing overlaps, at every sample."""
+    sim = asm_rs.Simulation.prepare(dim=2, n=64, pressure=100.0, seed=9, equilibration_strain=0.0)
+    worst = 0.0
+    for _ in range(20):
+        sim.run(0.5)
+        s = assert_physical(sim)
+        _, gaps, sig = dense.pair_gaps(s["positions"], s["radii"], s["box_length"], s["offset"], s["contacts"])
+        worst = max(worst, float(np.abs(gaps / sig).max(initial=0.0)))
+    assert sim.strain == pytest.approx(10.0)
+    assert worst < 1e-12
+    assert sim.stats()["collisions"] > 100
