@@ -150,6 +150,8 @@ const PROX_SHIFT: f64 = 1e-12;
 /// least this fraction of it. A regular N_a has $\rho\,\Omega_v \le \rho/\lambda_{min}$,
 /// which is below 1e-6 for every λ_min above 1e-6 (at p = 1e5, λ_min is of order 1e-3).
 pub const SINGULAR_RESPONSE: f64 = 1e-6;
+/// Accepted steps in a row at the smallest step length before a run fails as stalled.
+const MAX_FLOOR_STEPS: u64 = 100_000;
 /// Proximal steps allowed per solve before the forces are declared divergent.
 const MAX_PROX: usize = 200;
 
@@ -182,6 +184,8 @@ pub struct Simulation<const D: usize> {
     /// length, when no event ended it (the velocities are then smooth across it): the
     /// collision times of the next step are extrapolated from both ends.
     approach: Option<(f64, Vec<(u32, u32, f64, f64)>)>,
+    /// Accepted steps in a row at the floor length: a stalled state fails instead of hanging.
+    floor_steps: u64,
     events: Vec<Event>,
     /// Events and collisions logged since construction or [`Simulation::reset_log`].
     n_events: u64,
@@ -363,6 +367,7 @@ where
             lin: Factors::new(accuracy.solver),
             epoch: 0,
             approach: None,
+            floor_steps: 0,
             nlist: NeighbourList {
                 pairs: Vec::new(),
                 u: vec![Vect::<D>::zeros(); n],
@@ -1396,6 +1401,13 @@ where
         }
         self.strain += dt;
         self.stats.steps += 1;
+        self.floor_steps = if dt <= dt_floor { self.floor_steps + 1 } else { 0 };
+        if self.floor_steps > MAX_FLOOR_STEPS {
+            return Err(AsmError::Numerical {
+                strain: self.strain,
+                what: format!("{MAX_FLOOR_STEPS} steps in a row at the smallest step length: the state is stalled"),
+            });
+        }
         self.wrap_all();
         let free1 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
         if opening.is_empty() && !self.has_collision(&free1) {
