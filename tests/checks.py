@@ -69,7 +69,9 @@ def assert_physical(sim: asm_rs.Simulation, *, max_rate: float = 0.1, vtol: floa
         s["dense_solved"] = False
     else:
         s["dense_solved"] = True
-        vscale = np.abs(st["V_na"]).max(initial=0.0) + 1e-300
+        # velocities scale with the affine rates |γ| (V_na vanishes at round-off when no
+        # contact is loaded)
+        vscale = max(np.abs(st["V_na"]).max(initial=0.0), np.abs(gamma).max(initial=0.0), 1e-300)
         np.testing.assert_allclose(s["nonaffine"], st["V_na"], rtol=0, atol=vtol * vscale)
     return s
 

@@ -162,7 +162,7 @@ def kkt_residuals(N, v, f):
     return (
         float(np.min(f)) / scale,
         float(np.min(w)) / scale,
-        float(np.max(np.abs(f * w))) / (scale * max(float(np.max(np.abs(f))), 1e-300)),
+        float(np.max(np.abs(f * w))) / max(scale * float(np.max(np.abs(f))), 1e-300),
     )
 
 

@@ -68,7 +68,7 @@ def test_wrong_position_shape(shape):
     raises_naming("positions", asm_rs.Simulation.from_state, R, GOOD_A, L)
 
 
-@pytest.mark.parametrize("bad", [0.0, -10.0, np.nan])
+@pytest.mark.parametrize("bad", [0.0, -10.0, np.nan, 1e154])
 def test_bad_box_length(bad):
     raises_naming("box_length", asm_rs.Simulation.from_state, GOOD_R, GOOD_A, bad)
 
@@ -94,3 +94,20 @@ def test_prepare_needs_exactly_one_of_pressure_and_phi():
 
 def test_prepare_bad_dim():
     raises_naming("dim", asm_rs.Simulation.prepare, dim=4, n=16, pressure=10.0, seed=0)
+
+
+def test_unreachable_packing_fraction():
+    with pytest.raises(asm_rs.UnreachableError) as info:
+        asm_rs.Simulation.prepare(dim=2, n=32, phi=0.95, seed=0, equilibration_strain=0.0)
+    assert "phi = 0.95" in str(info.value) and "allowed" in str(info.value)
+
+
+@pytest.mark.parametrize("bad", [np.array([["a", "b"]] * 3), GOOD_R.astype(complex), GOOD_R.astype(object)])
+def test_positions_of_a_wrong_dtype(bad):
+    raises_naming("positions", asm_rs.Simulation.from_state, bad, GOOD_A, L)
+
+
+@pytest.mark.parametrize("acc, field", [({"max_step": "small"}, "max_step"), ({"solver": 3}, "solver"),
+                                        ({1: 0.1}, "accuracy"), ({"max_step": -1.0}, "max_step")])
+def test_accuracy_values_of_a_wrong_type(acc, field):
+    raises_naming(field, asm_rs.Simulation.from_state, GOOD_R, GOOD_A, L, accuracy=acc)

@@ -191,3 +191,33 @@ def test_cli_info_and_refusals(full_run, tmp_path):
     (tmp_path / "s.toml").write_text(SCENE.to_toml())
     r = cli("run", str(tmp_path / "s.toml"), "--out", str(full_run))
     assert r.returncode == 1 and "not empty" in r.stderr
+
+
+def test_engine_error_mid_run_keeps_what_was_written(tmp_path, monkeypatch):
+    """An engine error at strain 0.12 (injected: the real ones are rare and state-specific)
+    flushes every table, records the error in status.json and is raised; every table up to
+    the failure reads with polars and pandas."""
+    from asm_rs import _simulation
+
+    real = _simulation.Simulation.run_to
+
+    def failing(self, strain):
+        if strain > 0.12:
+            raise asm_rs.NumericalError("numerical failure at strain 0.12: injected")
+        return real(self, strain)
+
+    monkeypatch.setattr(_simulation.Simulation, "run_to", failing)
+    out = tmp_path / "failed"
+    with pytest.raises(asm_rs.NumericalError, match="injected"):
+        asm_rs.run_scene(SCENE, out)
+    status = json.loads((out / "status.json").read_text())
+    assert status["state"] == "failed" and "injected" in status["error"]
+    assert status["strain"] == pytest.approx(0.12)
+    for name in TABLES:
+        if (out / name).is_dir():
+            df = pl.read_parquet(out / name)
+            pd.read_parquet(out / name)
+            if "strain" in df.columns and df.height:
+                assert df["strain"].max() <= 0.12 + 1e-12, name
+    assert pl.read_parquet(out / "collisions").height > 0
+    assert "singular" in pl.read_parquet(out / "collisions").columns

@@ -57,7 +57,10 @@ def check_events(ev, n, strain0, strain1):
     for e in ev:
         assert e["kind"] in ("collision", "opening")
         assert 0 <= e["i"] < n and 0 <= e["k"] < n and e["i"] != e["k"]
-        if e["kind"] == "collision":
+        if e["kind"] == "collision" and e["singular"]:
+            # it closes a state of self-stress: no linear response exists
+            assert e["v_coll"] < 0 and all(e[c] is None for c in ("f_coll", "omega_v", "omega_c")), e
+        elif e["kind"] == "collision":
             vals = [e[c] for c in ("v_coll", "f_coll", "omega_v", "omega_c")]
             assert all(v is not None and np.isfinite(v) for v in vals), e
             assert e["v_coll"] < 0, e

@@ -92,7 +92,7 @@ pub struct Stats {
     pub prox_steps: u64,
     /// Linear responses computed at collisions.
     pub responses: u64,
-    /// Of these, responses that do not exist (the collision closes a state of self-stress).
+    /// Collisions logged whose response does not exist (they close a state of self-stress).
     pub singular_responses: u64,
     /// Pre-collision states computed.
     pub pre_states: u64,
@@ -186,6 +186,11 @@ pub struct Simulation<const D: usize> {
     approach: Option<(f64, Vec<(u32, u32, f64, f64)>)>,
     /// Accepted steps in a row at the floor length: a stalled state fails instead of hanging.
     floor_steps: u64,
+    /// Contacts (sorted) whose opening the LCP refused since the last collision: on a singular
+    /// N their force sits at the round-off of the solves along its null space, and a step is
+    /// not shortened again for it to cross zero (it still opens at a step's end if the LCP
+    /// lets it).
+    held: Vec<(u32, u32)>,
     events: Vec<Event>,
     /// Events and collisions logged since construction or [`Simulation::reset_log`].
     n_events: u64,
@@ -334,6 +339,15 @@ where
         let mean_diameter = 2.0 * radii.iter().sum::<f64>() / n as f64;
         let amax = radii.iter().cloned().fold(0.0, f64::max);
         let r_cut = 2.0 * amax + accuracy.skin * mean_diameter;
+        // positions hold gaps to ε·L: the event tolerance must stay above that
+        let l_max = accuracy.event_tol * mean_diameter / (4.0 * f64::EPSILON);
+        if box_length > l_max {
+            return Err(AsmError::invalid(
+                "box_length",
+                box_length,
+                &format!("<= {l_max:.6e} (event_tol × mean diameter / 4ε: positions must resolve gaps to the event tolerance)"),
+            ));
+        }
         if box_length <= 2.0 * r_cut {
             return Err(AsmError::invalid(
                 "box_length",
@@ -368,6 +382,7 @@ where
             epoch: 0,
             approach: None,
             floor_steps: 0,
+            held: Vec::new(),
             nlist: NeighbourList {
                 pairs: Vec::new(),
                 u: vec![Vect::<D>::zeros(); n],
@@ -607,6 +622,7 @@ where
         self.commit();
         self.nlist.valid = false;
         self.approach = None;
+        self.held.clear();
         Ok(())
     }
     /// The configuration (positions, radii, box, strain).
@@ -903,6 +919,7 @@ where
         let max_iter = 10 * m + 100;
         let mut iter = 0;
         let wtol = self.velocity_tol();
+        let eh = self.acc.event_tol * self.mean_diameter;
         // a candidate whose addition gives it no force (a gradient at round-off level) is not
         // tried again in this subproblem
         let mut refused = vec![false; m];
@@ -930,7 +947,8 @@ where
                 let mut alpha = f64::INFINITY;
                 let mut arg = usize::MAX;
                 for x in (0..m).filter(|&x| active[x] && z[x] <= 0.0) {
-                    let a = f[x] / (f[x] - z[x]);
+                    // a contact already at f = 0 (z = 0 too for an unloaded one: 0/0) leaves at once
+                    let a = if f[x] > 0.0 { f[x] / (f[x] - z[x]) } else { 0.0 };
                     if a < alpha {
                         alpha = a;
                         arg = x;
@@ -949,10 +967,11 @@ where
             };
             f.copy_from_slice(&z);
             self.stats.lcp_iterations += 1;
-            // outer loop: add the inactive candidate whose subproblem gradient is most negative
+            // outer loop: add the inactive candidate whose subproblem gradient is most negative;
+            // a candidate of the pattern that has moved apart is no contact and never joins
             let vna = self.vna_of(cand, &geo.normals, f);
             let mut worst = (-wtol, usize::MAX);
-            for x in (0..m).filter(|&x| !active[x] && !refused[x]) {
+            for x in (0..m).filter(|&x| !active[x] && !refused[x] && geo.gap[x] < eh) {
                 let (i, k) = cand[x];
                 let d = Self::separation(&self.pos, self.bx, i, k);
                 let w = self.radial_velocity(&d, &vna, kappa, i, k) - PROX_SHIFT * c[x];
@@ -1102,7 +1121,7 @@ where
     fn first_crossing(&self, free0: &[(u32, u32, f64, f64)], f: &[f64], pos: &[Vect<D>], bx: LeBox, vna: &[Vect<D>], kappa: f64, dt: f64, ftol: f64, eh: f64, crossed: &mut [bool]) -> f64 {
         let mut t_est = f64::INFINITY;
         for (c, &f1) in f.iter().enumerate() {
-            if self.mask[c] && f1 < -ftol {
+            if self.mask[c] && f1 < -ftol && self.held.binary_search(&self.net[c]).is_err() {
                 crossed[c] = true;
                 let f0 = self.fnet[c];
                 t_est = t_est.min(if f0 > f1 { dt * f0 / (f0 - f1) } else { 0.5 * dt });
@@ -1459,6 +1478,11 @@ where
                 a0[c] = false;
             }
             let mut dropped = self.solve_lcp(before.clone(), f0, a0)?;
+            for &c in opening.iter().filter(|&&c| self.mask[c]) {
+                if let Err(at) = self.held.binary_search(&before[c]) {
+                    self.held.insert(at, before[c]);
+                }
+            }
             dropped.extend(opening.iter().filter(|&&c| !self.mask[c]));
             dropped.sort_unstable();
             dropped.dedup();
@@ -1515,6 +1539,7 @@ where
         let index = self.n_collisions;
         let pre = Observe::due(self.observe.pre_state_every, index).then(|| self.pre_state());
         self.stats.pre_states += pre.is_some() as u64;
+        self.held.clear();
         let mut cand = self.contacts.clone();
         let at = cand.binary_search(&(i, k)).unwrap_err();
         cand.insert(at, (i, k));
@@ -1540,7 +1565,6 @@ where
             self.stats.responses += 1;
             omega_v = x[at];
             singular = PROX_SHIFT * omega_v > SINGULAR_RESPONSE;
-            self.stats.singular_responses += singular as u64;
             let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
             f_coll = df[at];
             omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
@@ -1575,6 +1599,7 @@ where
             .collect();
         self.settle()?;
         self.stats.collisions += 1;
+        self.stats.singular_responses += singular as u64;
         self.stats.openings += opened.len() as u64;
         self.n_events += 1;
         self.n_collisions += 1;

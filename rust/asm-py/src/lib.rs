@@ -173,15 +173,25 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
     let mut a = Accuracy::default();
     if let Some(d) = acc {
         for (k, v) in d.iter() {
-            let key: String = k.extract()?;
+            let py = d.py();
+            let key: String = k
+                .extract()
+                .map_err(|_| to_pyerr(py, AsmError::invalid("accuracy key", format!("{k}"), "a string")))?;
             if key == "solver" {
-                let name: String = v.extract()?;
+                let name: String = v
+                    .extract()
+                    .map_err(|_| to_pyerr(py, AsmError::invalid("solver", format!("{v}"), SOLVERS)))?;
                 a.solver = SolverPolicy::from_name(&name).ok_or_else(|| {
                     to_pyerr(d.py(), AsmError::invalid("solver", format!("{name:?}"), SOLVERS))
                 })?;
                 continue;
             }
-            let val: f64 = v.extract()?;
+            let val: f64 = match key.as_str() {
+                "max_step" | "max_displacement" | "event_tol" | "force_tol" | "projection_tol" | "skin" | "solver_tol" => v
+                    .extract()
+                    .map_err(|_| to_pyerr(py, AsmError::invalid(&key, format!("{:?}", v.to_string()), "a real number")))?,
+                _ => 0.0,
+            };
             match key.as_str() {
                 "max_step" => a.max_step = val,
                 "max_displacement" => a.max_displacement = val,
