@@ -376,7 +376,8 @@ class Simulation:
     def stats(self) -> dict[str, int]:
         """Work counters: collisions, openings, steps, rejected steps, LCP iterations,
         neighbour-list rebuilds, symbolic and numeric factorisations of N, solves, proximal
-        steps, and the per-collision observables computed (responses, pre_states, fields)."""
+        steps, the per-collision observables computed (responses, pre_states, fields), and
+        the logged collisions whose response does not exist (singular_responses)."""
         return dict(self._sim.stats())
 
     def __repr__(self) -> str:

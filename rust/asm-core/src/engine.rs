@@ -147,8 +147,9 @@ struct NeighbourList<const D: usize> {
 /// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
 const PROX_SHIFT: f64 = 1e-12;
 /// A response with $\rho\,\Omega_v$ above this is singular: the shift ρ, not N_a, sets at
-/// least this fraction of it. A regular N_a has $\rho\,\Omega_v \le \rho/\lambda_{min}$,
-/// which is below 1e-6 for every λ_min above 1e-6 (at p = 1e5, λ_min is of order 1e-3).
+/// least this fraction of it. A regular N_a has $\rho\,\Omega_v \le \rho/\lambda_{min}$, below
+/// 1e-6 whenever λ_min > 1e-6; a nearly singular one (λ_min down to 2e-8 was seen at N = 64,
+/// p = 1e4) can be flagged too, and its response is then not fixed by N_a to 1e-6 either.
 pub const SINGULAR_RESPONSE: f64 = 1e-6;
 /// Accepted steps in a row at the smallest step length before a run fails as stalled.
 const MAX_FLOOR_STEPS: u64 = 100_000;
@@ -623,6 +624,7 @@ where
         self.nlist.valid = false;
         self.approach = None;
         self.held.clear();
+        self.floor_steps = 0;
         Ok(())
     }
     /// The configuration (positions, radii, box, strain).
