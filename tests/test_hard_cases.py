@@ -6,7 +6,6 @@ sampled state also passes :func:`checks.assert_physical`.
 from __future__ import annotations
 
 import itertools
-import math
 
 import numpy as np
 import pytest
