@@ -339,8 +339,9 @@ class Simulation:
     def set_observe(self, *, response_every: int = 1, pre_state_every: int = 0, fields_every: int = 0) -> Simulation:
         """What to compute at collisions from now on, each at every k-th collision (0: never):
         the linear response (``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma``; null in
-        :meth:`events` when not computed), the state just before the collision, and the response fields Δf, ΔV
-        with the configuration. Unrequested ones cost nothing. Returns ``self``."""
+        :meth:`events` when not computed), the state just before the collision, and the
+        response fields Δf, ΔV with the configuration. Unrequested ones cost nothing. Returns
+        ``self``."""
         for name, v in (("response_every", response_every), ("pre_state_every", pre_state_every),
                         ("fields_every", fields_every)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:

@@ -24,8 +24,8 @@ from checks import assert_events_finite, assert_physical, collisions
 def test_near_jamming_p_1e4_and_1e5(dim, phi_max):
     """At p = 1e4 and 1e5 the packing sits at jamming to 1/p: N's condition number (over its
     nonzero eigenvalues) is 3e3 – 3e8 at N = 64, and the network is so close to isostatic
-    that collisions often close a state of self-stress (19–54 singular responses in these
-    runs, none at p = 100). Every sampled state still solves the model exactly."""
+    that collisions often close a state of self-stress (30–40 % of them in these runs, none
+    at p = 100). Every sampled state still solves the model exactly."""
     phis = []
     for p in (1e4, 1e5):
         sim = asm_rs.Simulation.prepare(dim=dim, n=64, pressure=p, seed=3, equilibration_strain=0.01)
