@@ -43,8 +43,8 @@ def assert_physical(sim: asm_rs.Simulation, *, max_rate: float = 0.1, vtol: floa
     assert np.all(np.abs(gaps) <= 1e-8 * sig)
     assert np.all(s["forces"] >= 0.0)
     # every touching pair, with the engine's force (0 where it has no contact)
-    keys, f, _ = dense.aligned_forces(c, s["forces"], dense.touching_pairs(R, a, L, off),
-                                      np.zeros(len(dense.touching_pairs(R, a, L, off))))
+    touching = dense.touching_pairs(R, a, L, off)
+    keys, f, _ = dense.aligned_forces(c, s["forces"], touching, np.zeros(len(touching)))
     pairs = np.array(keys, dtype=np.int64).reshape(-1, 2)
     S, _, r, gamma = dense.build_S(R, a, L, off, pairs)
     u = s["nonaffine"].ravel()

@@ -181,28 +181,21 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
                 let name: String = v
                     .extract()
                     .map_err(|_| to_pyerr(py, AsmError::invalid("solver", format!("{v}"), SOLVERS)))?;
-                a.solver = SolverPolicy::from_name(&name).ok_or_else(|| {
-                    to_pyerr(d.py(), AsmError::invalid("solver", format!("{name:?}"), SOLVERS))
-                })?;
+                a.solver = SolverPolicy::from_name(&name)
+                    .ok_or_else(|| to_pyerr(py, AsmError::invalid("solver", format!("{name:?}"), SOLVERS)))?;
                 continue;
             }
-            let val: f64 = match key.as_str() {
-                "max_step" | "max_displacement" | "event_tol" | "force_tol" | "projection_tol" | "skin" | "solver_tol" => v
-                    .extract()
-                    .map_err(|_| to_pyerr(py, AsmError::invalid(&key, format!("{:?}", v.to_string()), "a real number")))?,
-                _ => 0.0,
-            };
-            match key.as_str() {
-                "max_step" => a.max_step = val,
-                "max_displacement" => a.max_displacement = val,
-                "event_tol" => a.event_tol = val,
-                "force_tol" => a.force_tol = val,
-                "projection_tol" => a.projection_tol = val,
-                "skin" => a.skin = val,
-                "solver_tol" => a.solver_tol = val,
+            let slot = match key.as_str() {
+                "max_step" => &mut a.max_step,
+                "max_displacement" => &mut a.max_displacement,
+                "event_tol" => &mut a.event_tol,
+                "force_tol" => &mut a.force_tol,
+                "projection_tol" => &mut a.projection_tol,
+                "skin" => &mut a.skin,
+                "solver_tol" => &mut a.solver_tol,
                 _ => {
                     return Err(to_pyerr(
-                        d.py(),
+                        py,
                         AsmError::invalid(
                             "accuracy",
                             format!("{key:?}"),
@@ -210,7 +203,10 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
                         ),
                     ))
                 }
-            }
+            };
+            *slot = v
+                .extract()
+                .map_err(|_| to_pyerr(py, AsmError::invalid(&key, format!("{:?}", v.to_string()), "a real number")))?;
         }
     }
     Ok(a)
