@@ -242,7 +242,8 @@ class Simulation:
 
     @property
     def forces(self) -> npt.NDArray[np.float64]:
-        """(N_c,) contact forces (repulsive positive), in the order of :attr:`contacts`."""
+        """(N_c,) contact forces (repulsive positive), in the order of :attr:`contacts`. On a
+        singular N (states of self-stress) the minimum-norm ones (README, "Singular N")."""
         return self._sim.forces
 
     @property
@@ -378,7 +379,9 @@ class Simulation:
         """Work counters: collisions, openings, steps, rejected steps, LCP iterations,
         neighbour-list rebuilds, symbolic and numeric factorisations of N, solves, proximal
         steps, the per-collision observables computed (responses, pre_states, fields), and
-        the logged collisions whose response does not exist (singular_responses)."""
+        the logged collisions whose response does not exist (singular_responses), and the
+        force solutions projected onto minimum norm along states of self-stress
+        (self_stress_pins)."""
         return dict(self._sim.stats())
 
     def __repr__(self) -> str:

@@ -4,7 +4,7 @@ tests.
 :func:`assert_physical` holds a state to the model: finite numbers; no pair overlapping
 beyond round-off (all pairs, dense); every contact touching; f ≥ 0; the KKT conditions of
 the ASM's QP on every touching pair, which certify that the velocities are its unique
-solution (unique even where forces are not); power balance Σ|V_na|² = −⟨f|γ + κr⟩; the
+solution (unique even where forces are not); on a singular N, forces of least norm; power balance Σ|V_na|² = −⟨f|γ + κr⟩; the
 pressure target when the dilation rate is not at its cap; and, where the dense NNLS
 reference can solve the state, its velocities.
 """
@@ -59,6 +59,12 @@ def assert_physical(sim: asm_rs.Simulation, *, max_rate: float = 0.1, vtol: floa
     assert np.all(np.abs(f * w) <= vtol * wscale * (np.abs(f).max(initial=0.0) + 1e-300))
     if s["ensemble"] == "pressure" and s["kappa"] > -0.999 * max_rate:
         assert s["pressure"] == pytest.approx(s["target_pressure"], rel=1e-8)
+    # on a singular N, the least-norm forces (README, "Singular N"), against a dense basis of
+    # the engine's network's states of self-stress
+    Sc, _, rc, _ = dense.build_S(R, a, L, off, c)
+    Z = dense.free_self_stresses(Sc, rc if s["ensemble"] == "pressure" else None)
+    s["n_free_self_stresses"] = Z.shape[1]
+    assert dense.min_norm_residual(Z, s["forces"]) <= 1e-9, "forces are not the least-norm ones"
     # power balance: Σ|V_na|² = −⟨f|γ + κr⟩ up to ⟨f|w⟩
     power = float(u @ u)
     work = -float(f @ (gamma + s["kappa"] * r))

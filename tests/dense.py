@@ -233,6 +233,34 @@ def forces_unique(S, f, rtol=1e-9):
     return bool(sv.min() > rtol * sv.max())
 
 
+def free_self_stresses(S, r=None):
+    """Orthonormal basis (columns) of the states of self-stress z (Sᵀz = 0) of the rows of S;
+    with r (constant pressure), only those with ⟨r|z⟩ = 0: a self-stress carrying pressure
+    has its amplitude fixed by the target."""
+    Z = scipy.linalg.null_space(np.asarray(S, dtype=np.float64).T)
+    if r is not None and Z.shape[1]:
+        t = Z.T @ np.asarray(r, dtype=np.float64)
+        if np.linalg.norm(t) > 1e-12 * np.linalg.norm(r):
+            Z = Z @ scipy.linalg.null_space(t[None, :])
+    return Z
+
+
+def min_norm_residual(Z, f):
+    """How far f ≥ 0 is from the least-norm point of {f + Z c ≥ 0}, relative to |f|: the
+    optimality condition is Zᵀf = Zᵀμ with μ ≥ 0 on the zero forces, and this is the
+    smallest |Zᵀ(f − μ)|/|f| over such μ (0 for the least-norm forces)."""
+    f = np.asarray(f, dtype=np.float64)
+    fn = np.linalg.norm(f)
+    if Z.shape[1] == 0 or fn == 0.0:
+        return 0.0
+    g = Z.T @ f
+    zero = f <= 1e-12 * np.abs(f).max()
+    if not np.any(zero):
+        return float(np.linalg.norm(g) / fn)
+    _, res = nnls(Z[zero].T, g)
+    return float(res / fn)
+
+
 def solve_state(positions, radii, L, offset, kappa=0.0, tol=1e-8, pairs=None):
     """The exact instantaneous ASM state from geometry alone.
 

@@ -72,7 +72,8 @@ def cuboctahedron(L: float) -> tuple[np.ndarray, np.ndarray]:
 def test_over_constrained_cluster_under_compression(build, n_contacts, n_self_stress):
     """A compressed crystalline cluster loads every contact: N is singular. Velocities are
     the unique QP solution; the stresses are unique too (a self-stress that does not wrap the
-    box carries none), so they equal the dense reference's whatever the forces' null part."""
+    box carries none); the forces are the minimum-norm ones: the dense reference's with
+    their part along the self-stresses projected out."""
     L = 20.0
     R, a = build(L)
     rate = 2.0  # above the largest shear rate of any contact: every contact is compressed
@@ -87,6 +88,12 @@ def test_over_constrained_cluster_under_compression(build, n_contacts, n_self_st
         st = dense.solve_state(s["positions"], a, s["box_length"], s["offset"], kappa=s["kappa"])
         assert s["pressure"] == pytest.approx(st["pressure"], rel=1e-12)
         assert s["shear_stress"] == pytest.approx(st["shear_stress"], rel=1e-12)
+        keys, fe, fd = dense.aligned_forces(s["contacts"], s["forces"], st["pairs"], st["f"])
+        Sk, *_ = dense.build_S(s["positions"], a, s["box_length"], s["offset"], np.array(keys))
+        Z = scipy.linalg.null_space(Sk.T)
+        f_min = fd - Z @ (Z.T @ fd)
+        assert np.all(f_min > 0)
+        np.testing.assert_allclose(fe, f_min, rtol=0, atol=1e-10 * np.abs(f_min).max())
     # compressed as a rigid body: the box shrinks, the cluster does not
     assert s["box_length"] < 0.75 * L
     assert sim.stats()["collisions"] == 0

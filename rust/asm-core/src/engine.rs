@@ -11,6 +11,7 @@ use nalgebra::SVector;
 
 use crate::broadphase::{min_image, BroadPhase, Dim, LeBox};
 use crate::error::{AsmError, Result};
+use crate::null_space::{min_norm, null_basis, orthogonal_to, NullOps};
 use crate::observe::{rattlers, Fields, Observe, PreState};
 use crate::params::{Accuracy, Ensemble};
 use crate::record::Configuration;
@@ -90,6 +91,9 @@ pub struct Stats {
     pub pcg_iterations: u64,
     /// Proximal steps of the force solves (each one or two solves).
     pub prox_steps: u64,
+    /// Force solutions whose part along free states of self-stress was projected out
+    /// (the minimum-norm rule on a singular N).
+    pub self_stress_pins: u64,
     /// Linear responses computed at collisions.
     pub responses: u64,
     /// Collisions logged whose response does not exist (they close a state of self-stress).
@@ -144,6 +148,41 @@ struct NeighbourList<const D: usize> {
     valid: bool,
 }
 
+/// The states of self-stress of the last network whose forces were pinned, at positions near
+/// the current ones (see [`crate::null_space`]).
+struct SelfStress {
+    pairs: Vec<(u32, u32)>,
+    mask: Vec<bool>,
+    /// Orthonormal basis of the null space of $N$ on the active contacts.
+    basis: Vec<Vec<f64>>,
+    /// Dimension of the part the ensemble leaves free (0: forces are unique).
+    free: usize,
+}
+
+/// Solves with one factor and $|S^\top x|^2$ for a contact pattern, for the null-space search.
+struct PatternOps<'a, const D: usize> {
+    lin: &'a mut Factors,
+    j: usize,
+    pairs: &'a [(u32, u32)],
+    normals: &'a [f64],
+    n: usize,
+}
+
+impl<const D: usize> NullOps for PatternOps<'_, D> {
+    fn solve(&mut self, x: &mut [f64]) {
+        self.lin.solve(self.j, x, PCG_TOL);
+    }
+    fn st_norm2(&self, x: &[f64]) -> f64 {
+        let mut v = vec![Vect::<D>::zeros(); self.n];
+        for (c, &(i, k)) in self.pairs.iter().enumerate() {
+            let n = Vect::<D>::from_column_slice(&self.normals[c * D..c * D + D]) * x[c];
+            v[k as usize] += n;
+            v[i as usize] -= n;
+        }
+        v.iter().map(|v| v.norm_squared()).sum()
+    }
+}
+
 /// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
 const PROX_SHIFT: f64 = 1e-12;
 /// A response with $\rho\,\Omega_v$ above this is singular: the shift ρ, not N_a, sets at
@@ -192,6 +231,8 @@ pub struct Simulation<const D: usize> {
     /// not shortened again for it to cross zero (it still opens at a step's end if the LCP
     /// lets it).
     held: Vec<(u32, u32)>,
+    /// States of self-stress of the current network, refined as it moves.
+    self_stress: Option<SelfStress>,
     events: Vec<Event>,
     /// Events and collisions logged since construction or [`Simulation::reset_log`].
     n_events: u64,
@@ -384,6 +425,7 @@ where
             approach: None,
             floor_steps: 0,
             held: Vec::new(),
+            self_stress: None,
             nlist: NeighbourList {
                 pairs: Vec::new(),
                 u: vec![Vect::<D>::zeros(); n],
@@ -438,7 +480,8 @@ where
     pub fn contacts(&self) -> &[(u32, u32)] {
         &self.contacts
     }
-    /// Contact forces, in the order of [`Simulation::contacts`].
+    /// Contact forces, in the order of [`Simulation::contacts`]; on a singular N the
+    /// minimum-norm ones (see [`crate::null_space`]).
     pub fn forces(&self) -> &[f64] {
         &self.forces
     }
@@ -612,11 +655,13 @@ where
     /// run restored from its checkpoints follows the same trajectory bit for bit.
     pub fn canonicalize(&mut self) -> Result<()> {
         self.epoch += 1;
+        self.self_stress = None;
         let (net, mask) = (self.net.clone(), self.mask.clone());
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
         let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa).ok_or_else(|| self.unsolvable())?;
         self.lin.clear();
+        self.self_stress = None;
         self.ngeo = geo;
         self.fnet = f;
         self.kappa = kappa;
@@ -667,6 +712,7 @@ where
     pub fn set_ensemble(&mut self, ensemble: Ensemble) -> Result<()> {
         ensemble.validate()?;
         self.ensemble = ensemble;
+        self.self_stress = None;
         let cand = self.net.clone();
         let f0 = self.fnet.iter().map(|f| f.max(0.0)).collect();
         self.solve_lcp(cand, f0, self.mask.clone())?;
@@ -813,9 +859,9 @@ where
     }
 
     /// Exact forces and κ on a fixed active set, $N f = -(\gamma + \kappa r)$: proximal steps from
-    /// the forces `start` (κ `k0`) until the contact velocities vanish to `solver_tol`. Where
-    /// $N$ is singular the forces along its null space keep their start values; a rigid loop
-    /// that carries pressure gets κ and its force from the pressure. `None` when the steps do
+    /// the forces `start` (κ `k0`) until the contact velocities vanish to `solver_tol`, then
+    /// the minimum-norm rule along the free states of self-stress; a rigid loop that carries
+    /// pressure gets κ and its force from the pressure. `None` when the steps do
     /// not converge: the set has no solution (the strain rate loads a state of self-stress),
     /// so a contact must open.
     fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64) -> Option<(Vec<f64>, f64)> {
@@ -824,11 +870,38 @@ where
             let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc);
             self.stats.prox_steps += 1;
             if self.prox_converged(j, geo, mask, &z, k) {
+                let mut z = z;
+                self.pin_self_stress(j, geo, mask, &mut z);
                 return Some((z, k));
             }
             (c, kc) = (z, k);
         }
         None
+    }
+
+    /// Makes the forces `f` on the active contacts `mask` of matrix `j` the least-norm
+    /// solution (see [`crate::null_space`]): their part along the states of self-stress that
+    /// the ensemble leaves free is projected out, keeping f ≥ 0. Costs one probe solve per new
+    /// network without self-stress, and one solve per state of self-stress and call otherwise.
+    fn pin_self_stress(&mut self, j: usize, geo: &Geometry, mask: &[bool], f: &mut [f64]) {
+        let known = self.self_stress.as_ref().filter(|s| s.pairs.as_slice() == self.lin.pairs(j) && s.mask.as_slice() == mask);
+        if known.is_some_and(|s| s.free == 0) {
+            return;
+        }
+        let previous = known.map(|s| s.basis.clone());
+        let pairs = self.lin.pairs(j).to_vec();
+        let mut ops = PatternOps::<D> { lin: &mut self.lin, j, pairs: &pairs, normals: &geo.normals, n: self.pos.len() };
+        let basis = null_basis(&mut ops, &pairs, mask, PROX_SHIFT, previous.as_deref());
+        let free_basis = match self.ensemble {
+            Ensemble::Pressure { .. } => {
+                let r: Vec<f64> = (0..mask.len()).map(|c| if mask[c] { geo.r[c] } else { 0.0 }).collect();
+                orthogonal_to(basis.clone(), &r)
+            }
+            Ensemble::Volume => basis.clone(),
+        };
+        min_norm(f, &free_basis, mask);
+        self.stats.self_stress_pins += !free_basis.is_empty() as u64;
+        self.self_stress = Some(SelfStress { pairs, mask: mask.to_vec(), basis, free: free_basis.len() });
     }
 
     fn unsolvable(&self) -> AsmError {
@@ -904,6 +977,7 @@ where
             let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc)?;
             let j = self.factor(cand, active, geo, self.epoch);
             if self.prox_converged(j, geo, active, f, kappa) {
+                self.pin_self_stress(j, geo, active, f);
                 return Ok(kappa);
             }
             centre.copy_from_slice(f);

@@ -6,6 +6,7 @@
 pub mod broadphase;
 pub mod engine;
 pub mod error;
+pub mod null_space;
 pub mod observe;
 pub mod params;
 pub mod prepare;

@@ -569,6 +569,11 @@ impl Factors {
         self.counts.solves += 1;
     }
 
+    /// The contacts of matrix `j`.
+    pub fn pairs(&self, j: usize) -> &[(u32, u32)] {
+        self.entries[j].m.pairs()
+    }
+
     /// $y = N x$ for matrix `j` (unshifted).
     pub fn mul(&self, j: usize, x: &[f64], y: &mut [f64]) {
         self.entries[j].m.mul(x, y);

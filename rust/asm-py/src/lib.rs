@@ -560,6 +560,7 @@ impl PySimulation {
             solves: stat("solves")?,
             pcg_iterations: stat("pcg_iterations")?,
             prox_steps: stat("prox_steps")?,
+            self_stress_pins: stat("self_stress_pins")?,
             responses: stat("responses")?,
             singular_responses: stat("singular_responses")?,
             pre_states: stat("pre_states")?,
@@ -617,6 +618,7 @@ fn stats_dict<'py>(py: Python<'py>, s: Stats) -> PyResult<Bound<'py, PyDict>> {
     d.set_item("solves", s.solves)?;
     d.set_item("pcg_iterations", s.pcg_iterations)?;
     d.set_item("prox_steps", s.prox_steps)?;
+    d.set_item("self_stress_pins", s.self_stress_pins)?;
     d.set_item("responses", s.responses)?;
     d.set_item("singular_responses", s.singular_responses)?;
     d.set_item("pre_states", s.pre_states)?;
