@@ -11,6 +11,7 @@ from ._asm_rs import __version__
 from ._simulation import Accuracy, Simulation, accuracy_preset
 from .runner import info, read_table, run_scene
 from .scene import Scene
+from .sweeps import Sweep, scan, sweep
 from .errors import AsmError, InputError, NumericalError, OverlapError, UnreachableError
 
 __all__ = [
@@ -23,9 +24,12 @@ __all__ = [
     "OverlapError",
     "Scene",
     "Simulation",
+    "Sweep",
     "UnreachableError",
     "errors",
     "info",
     "read_table",
     "run_scene",
+    "scan",
+    "sweep",
 ]

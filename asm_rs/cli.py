@@ -3,6 +3,8 @@
     asm-rs run SCENE.toml --out DIR     run a scene into a run folder (progress on stderr)
     asm-rs run --resume DIR             continue a run from its last checkpoint
     asm-rs info DIR                     summary of a run folder
+    asm-rs sweep SWEEP.toml --out DIR   every run of a sweep (again: skips finished runs,
+                                        resumes unfinished ones); --scheduler ADDRESS for Dask
 """
 
 from __future__ import annotations
@@ -28,6 +30,20 @@ def _run(a: argparse.Namespace) -> int:
             return 2
         out = run_scene(a.scene, a.out, progress=not a.quiet)
     return _info_exit(out, strict=True)
+
+
+def _sweep(a: argparse.Namespace) -> int:
+    from .sweeps import Sweep, sweep
+
+    t = sweep(Sweep.load(a.sweep), out=a.out, client=a.scheduler, processes=a.processes, progress=not a.quiet)
+    rows = t.to_pylist()
+    if not a.quiet:
+        for r in rows:
+            where = " ".join(f"{k}={v}" for k, v in r.items() if k not in ("state", "strain", "collisions", "error", "wall_s", "skipped"))
+            tail = f"  ({r['error']})" if r["error"] else ""
+            n = "" if r["collisions"] is None else f"{r['collisions']:>9} collisions"
+            print(f"{where:<32} {r['state']:<8} strain {r['strain']:<10.6g} {n}{tail}")
+    return 0 if all(r["state"] == "done" for r in rows) else 1
 
 
 def _info_exit(out: object, strict: bool = False) -> int:
@@ -73,6 +89,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     i = sub.add_parser("info", help="summary of a run folder")
     i.add_argument("dir")
     i.set_defaults(func=lambda a: _info_exit(a.dir))
+    w = sub.add_parser("sweep", help="run every combination of a sweep (again: resume it)")
+    w.add_argument("sweep", help="sweep TOML file")
+    w.add_argument("--out", required=True, help="sweep folder (new, or the same sweep's to resume)")
+    w.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (default: local processes)")
+    w.add_argument("--processes", type=int, help="local worker processes (default: one per core)")
+    w.add_argument("-q", "--quiet", action="store_true", help="no progress, no summary")
+    w.set_defaults(func=_sweep)
     a = ap.parse_args(argv)
     _quiet = bool(getattr(a, "quiet", False))
     try:

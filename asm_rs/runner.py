@@ -3,9 +3,13 @@
 Layout of a run folder::
 
     DIR/scene.toml              the scene, as validated
-    DIR/status.json             state (running, done, interrupted, failed), strain, error
+    DIR/status.json             state (running, done, interrupted, failed), strain, error, the
+                                strains it was resumed from
     DIR/checkpoint.npz          the last checkpoint (engine state and table positions)
     DIR/<table>/part-000000.parquet, part-000001.parquet, ...
+
+A run of a sweep (:mod:`asm_rs.sweeps`) keeps its tables in the sweep's datasets instead,
+``SWEEP/<table>/p=…/seed=…/``; its ``DIR/tables.json`` says where.
 
 Each table is a Parquet dataset: a folder of complete files, each written to a temporary name
 and renamed into place, so a crash loses at most the rows not yet flushed and never leaves a
@@ -78,8 +82,8 @@ def _write_atomic(path: Path, write: Any) -> None:
 class _Table:
     """A table written as numbered Parquet parts, flushed in groups of rows."""
 
-    def __init__(self, root: Path, name: str, metadata: dict[bytes, bytes], flush_rows: int, parts: int) -> None:
-        self.dir = root / name
+    def __init__(self, path: Path, metadata: dict[bytes, bytes], flush_rows: int, parts: int) -> None:
+        self.dir = path
         self.dir.mkdir(parents=True, exist_ok=True)
         self.metadata = metadata
         self.flush_rows = flush_rows
@@ -147,7 +151,13 @@ class _Progress:
 
 
 def _status(out: Path, **kw: Any) -> None:
+    """Writes status.json; the strains the run was resumed from (``resumes``) are kept."""
+    try:
+        resumes = json.loads((out / "status.json").read_text()).get("resumes", [])
+    except (OSError, ValueError):
+        resumes = []
     d = {"asm_rs_version": __version__, **kw}
+    d.setdefault("resumes", resumes)
     _write_atomic(out / "status.json", lambda p: p.write_text(json.dumps(d, indent=1)))
 
 
@@ -166,7 +176,7 @@ class _Run:
         }
         wanted = [name for name in TABLES if self._wants(name)]
         self.tables = {
-            name: _Table(out, name, md, scene.run.flush_rows, parts.get(name, 0)) for name in wanted
+            name: _Table(table_dir(out, name), md, scene.run.flush_rows, parts.get(name, 0)) for name in wanted
         }
         self.n_collisions: int = meta.get("n_collisions", 0)
         # open velocity-correlation windows: origin strain -> V_na at the origin
@@ -447,12 +457,24 @@ def _prepare(scene: Scene) -> Simulation:
     )
 
 
+def table_dir(out: str | Path, table: str) -> Path:
+    """Where the run folder ``out`` keeps ``table``: ``out/table``, or for a run of a sweep the
+    partition of the sweep's dataset that ``out/tables.json`` names."""
+    out = Path(out)
+    link = out / "tables.json"
+    if link.is_file():
+        d = json.loads(link.read_text())
+        return out / d["root"] / table / d["partition"]
+    return out / table
+
+
 def run_scene(
     scene: Scene | str | Path | None,
     out: str | Path,
     *,
     resume: bool = False,
     progress: bool = False,
+    tables: tuple[str, str] | None = None,
 ) -> Path:
     """Runs ``scene`` into the run folder ``out`` and returns its path.
 
@@ -460,6 +482,8 @@ def run_scene(
     continues from its last checkpoint; a finished run is left as it is. Ctrl-C (SIGINT) stops
     at the next stop, flushes every table and checkpoints, so that ``resume`` continues it. An
     engine error flushes what was written, records the error in ``status.json`` and is raised.
+    ``tables = (root, partition)``, for sweeps, writes each table to
+    ``out/root/<table>/partition`` (root relative to ``out``) instead of ``out/<table>``.
     """
     out = Path(out)
     if resume:
@@ -477,6 +501,8 @@ def run_scene(
                 "empty folder (or resume=True to continue the run in it)"
             )
         out.mkdir(parents=True, exist_ok=True)
+        if tables is not None:
+            (out / "tables.json").write_text(json.dumps({"root": str(tables[0]), "partition": str(tables[1])}))
         (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8")
     assert isinstance(scene, Scene)
 
@@ -485,9 +511,12 @@ def run_scene(
         run = _Run(scene, out, sim, meta["parts"], meta)
         for t in run.tables.values():
             t.truncate()
+        st = json.loads((out / "status.json").read_text())
+        if st.get("state") != "done":
+            _status(out, **{**st, "resumes": [*st.get("resumes", []), sim.strain]})
     else:
         for name in TABLES:
-            shutil.rmtree(out / name, ignore_errors=True)
+            shutil.rmtree(table_dir(out, name), ignore_errors=True)
         _status(out, state="preparing", strain=0.0)
         if progress:
             sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n} ...\n")
@@ -506,7 +535,8 @@ def run_scene(
 
     old = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
     # test hook: "KILL:0.17" or "INT:0.12" sends that signal to this process at that strain
-    hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT")
+    # of a new run (not of a resumed one)
+    hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT") if not resume else None
     hook_sig, hook_at = (hook.split(":") if hook else ("", "inf"))
     try:
         _status(out, state="running", strain=sim.strain)
@@ -551,7 +581,7 @@ def read_table(out: str | Path, table: str) -> pa.Table:
     ``polars.read_parquet(out/table)`` directly)."""
     if table not in TABLES:
         raise InputError(f"invalid table = {table!r}: allowed is one of {', '.join(TABLES)}")
-    path = Path(out) / table
+    path = table_dir(out, table)
     if not path.is_dir():
         raise InputError(f"invalid table = {table!r}: the run in {str(out)!r} did not record it")
     return pq.read_table(path)
@@ -566,7 +596,7 @@ def info(out: str | Path) -> dict[str, Any]:
     status = json.loads((out / "status.json").read_text()) if (out / "status.json").is_file() else {}
     rows = {}
     for name in TABLES:
-        d = out / name
+        d = table_dir(out, name)
         if d.is_dir():
             rows[name] = sum(pq.ParquetFile(p).metadata.num_rows for p in sorted(d.glob("part-*.parquet")))
     return {"scene": scene, "status": status, "rows": rows}

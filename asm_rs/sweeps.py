@@ -1,0 +1,466 @@
+"""Parameter sweeps: one scene template, the parameters to vary, one run per combination.
+
+    asm-rs sweep SWEEP.toml --out DIR [--scheduler ADDRESS] [--processes N]
+
+A sweep file names a template scene and the values of each parameter::
+
+    scene = "default_2d.toml"     # relative to this file; or the scene inline as [template]
+    [vary]
+    p = [10.0, 100.0, 1000.0]     # short names: p, phi, seed, n, dim
+    seed = [1, 2, 3]
+    "run.strain" = [0.5]          # or any scene field by its dotted path (partition: strain)
+
+Layout of a sweep folder::
+
+    DIR/sweep.toml                          the sweep, as validated
+    DIR/status.json                         every run: partition, state, strain, error
+    DIR/runs/p=100.0/seed=1/                each run's folder (scene.toml, status.json,
+                                            checkpoint.npz; see asm_rs.runner)
+    DIR/<table>/p=100.0/seed=1/part-*.parquet   each table: one hive-partitioned dataset
+
+``polars.scan_parquet(DIR/"collisions", hive_partitioning=True)``, ``pandas.read_parquet(
+DIR/"collisions")`` and :func:`scan` read a table of every run, the partitions as columns.
+
+Runs go to local processes by default, or to a Dask distributed cluster (``client=`` a
+``distributed.Client`` or a scheduler address); workers must see ``DIR`` on a shared file
+system. Running a sweep again skips finished runs, resumes unfinished ones from their last
+checkpoint and retries failed ones; a failed run is recorded with its error and the others go on.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from .errors import InputError
+from .runner import _status, _write_atomic, info, run_scene
+from .scene import Scene, _toml_value, tomllib
+
+__all__ = ["Sweep", "sweep", "scan", "ALIASES"]
+
+#: Short parameter names and the scene fields they set.
+ALIASES = {
+    "p": "ensemble.pressure",
+    "phi": "ensemble.phi",
+    "seed": "system.seed",
+    "n": "system.n",
+    "dim": "system.dim",
+}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of a sweep: its partition (name, value) pairs and its scene."""
+
+    partition: tuple[tuple[str, Any], ...]
+    scene: Scene
+
+    @property
+    def path(self) -> str:
+        """The partition as a relative path, ``p=100.0/seed=1``."""
+        return "/".join(f"{k}={_hive_value(v)}" for k, v in self.partition)
+
+
+def _hive_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A template scene and the values of each parameter to vary (in partition order)."""
+
+    template: Scene
+    vary: tuple[tuple[str, tuple[Any, ...]], ...]
+
+    @classmethod
+    def build(cls, template: Scene | str | Path | Mapping[str, Any], vary: Mapping[str, Sequence[Any]]) -> Sweep:
+        """Validates a template (a Scene, a TOML path or a dict) and the parameters."""
+        if isinstance(template, Mapping):
+            template = Scene.from_dict(dict(template))
+        elif not isinstance(template, Scene):
+            template = Scene.load(template)
+        if not isinstance(vary, Mapping) or not vary:
+            raise InputError(f"invalid vary = {vary!r}: allowed is a non-empty table of parameter = [values]")
+        items = []
+        names = set()
+        for key, values in vary.items():
+            field = ALIASES.get(key, key)
+            if field.count(".") < 1:
+                raise InputError(
+                    f"invalid vary.{key}: allowed is a short name ({', '.join(ALIASES)}) or a scene field "
+                    "by its dotted path, e.g. \"run.strain\""
+                )
+            name = key if key in ALIASES else field.rsplit(".", 1)[1]
+            if name in names:
+                raise InputError(f"invalid vary.{key}: partition name {name!r} is given twice")
+            names.add(name)
+            if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or len(values) == 0:
+                raise InputError(f"invalid vary.{key} = {values!r}: allowed is a non-empty list of values")
+            for v in values:
+                if isinstance(v, str) and any(c in v for c in "/=\\"):
+                    raise InputError(f"invalid vary.{key} value {v!r}: allowed is a value without '/', '\\' or '='")
+            if len(set(map(_hive_value, values))) != len(values):
+                raise InputError(f"invalid vary.{key} = {list(values)!r}: a value is given twice")
+            items.append((key, tuple(values)))
+        sw = cls(template, tuple(items))
+        sw.runs()  # every combination must be a valid scene
+        return sw
+
+    @classmethod
+    def load(cls, path: str | Path) -> Sweep:
+        """Reads a sweep file (see the module docstring)."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as e:
+            raise InputError(f"invalid sweep = {str(path)!r}: {e.strerror}; allowed is a readable TOML file") from None
+        except tomllib.TOMLDecodeError as e:
+            raise InputError(f"invalid sweep = {str(path)!r}: not TOML ({e})") from None
+        return cls.from_dict(data, base=path.parent)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], base: str | Path = ".") -> Sweep:
+        """The structure of the sweep file: ``scene`` (a path relative to ``base``) or
+        ``template`` (the scene inline), and ``vary``."""
+        unknown = set(data) - {"scene", "template", "vary"}
+        if unknown:
+            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, vary")
+        if ("scene" in data) == ("template" in data):
+            raise InputError("invalid sweep: give exactly one of scene = \"FILE.toml\" and [template]")
+        template: Any = data["template"] if "template" in data else Path(base) / str(data["scene"])
+        return cls.build(template, data.get("vary", {}))
+
+    def runs(self) -> list[Run]:
+        """Every combination of the values, in the order of the parameters."""
+        out = []
+        for combo in itertools.product(*(values for _, values in self.vary)):
+            d = self.template.to_dict()
+            partition = []
+            for (key, _), value in zip(self.vary, combo):
+                field = ALIASES.get(key, key)
+                *sections, leaf = field.split(".")
+                node = d
+                for sec in sections:
+                    node = node.setdefault(sec, {})
+                    if not isinstance(node, dict):
+                        raise InputError(f"invalid vary.{key}: {field!r} is not a scene field")
+                node[leaf] = value
+                partition.append((key if key in ALIASES else leaf, value))
+            try:
+                scene = Scene.from_dict(d)
+            except InputError as e:
+                where = ", ".join(f"{k} = {v!r}" for k, v in partition)
+                raise InputError(f"invalid sweep run ({where}): {e}") from None
+            # partition values as the scene holds them (10 -> 10.0 for a float field)
+            valid = scene.to_dict()
+            for j, (key, _) in enumerate(self.vary):
+                node = valid
+                for part in ALIASES.get(key, key).split("."):
+                    node = node[part]
+                partition[j] = (partition[j][0], node)
+            out.append(Run(tuple(partition), scene))
+        return out
+
+    def to_toml(self) -> str:
+        """The sweep with its template inline (read back by :meth:`from_dict` to an equal sweep)."""
+        vary = "\n".join(f"{json.dumps(k)} = [{', '.join(_toml_value(v) for v in vals)}]" for k, vals in self.vary)
+        body = "\n".join("[template." + line[1:] if line.startswith("[") else line for line in self.template.to_toml().splitlines())
+        return f"[vary]\n{vary}\n\n{body}\n"
+
+
+# ---------------------------------------------------------------------- one run (on a worker)
+
+
+def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
+    """Runs (or resumes, or skips) one run of a sweep; never raises for the run's own errors."""
+    out = Path(run_dir)
+    t0 = time.perf_counter()
+    status = _read_json(out / "status.json")
+    if status.get("state") == "done":
+        return {**status, "skipped": True, "wall_s": 0.0, "rows": _rows(out)}
+    try:
+        if (out / "checkpoint.npz").is_file():
+            run_scene(None, out, resume=True)
+        else:
+            # nothing to resume (a new run, or one that failed while preparing): from scratch
+            shutil.rmtree(out, ignore_errors=True)
+            depth = len(Path(partition).parts) + 1
+            run_scene(Scene.from_toml(scene_toml), out, tables=("/".join([".."] * depth), partition))
+    except Exception as e:  # recorded, so that the other runs go on
+        status = _read_json(out / "status.json")
+        if status.get("state") != "failed":
+            out.mkdir(parents=True, exist_ok=True)
+            _status(out, state="failed", strain=float(status.get("strain", 0.0)), error=f"{type(e).__name__}: {e}")
+    return {**_read_json(out / "status.json"), "skipped": False, "wall_s": time.perf_counter() - t0, "rows": _rows(out)}
+
+
+def _rows(out: Path) -> dict[str, int]:
+    try:
+        return dict(info(out)["rows"])
+    except InputError:
+        return {}
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return dict(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return {}
+
+
+# ---------------------------------------------------------------------- the driver
+
+
+def sweep(
+    template: Scene | str | Path | Mapping[str, Any] | Sweep,
+    vary: Mapping[str, Sequence[Any]] | None = None,
+    out: str | Path = "sweep",
+    *,
+    client: Any = None,
+    processes: int | None = None,
+    progress: bool = False,
+) -> pa.Table:
+    """Runs every combination of ``vary`` on ``template`` into the sweep folder ``out``.
+
+    ``template`` is a Scene, a scene TOML path or dict (with ``vary``), or a :class:`Sweep`.
+    ``client`` is a ``distributed.Client`` or a scheduler address (``"tcp://host:8786"``);
+    without it the runs go to ``processes`` local processes (default: one per core). A
+    sweep folder that exists must hold the same sweep: its finished runs are skipped, the
+    unfinished resumed, the failed retried. Returns one row per run: the partition columns,
+    ``state`` (done, failed), ``strain``, ``collisions`` (rows of its collisions table),
+    ``error``, ``wall_s`` and ``skipped`` (already finished when its task started).
+    """
+    sw = template if isinstance(template, Sweep) else Sweep.build(template, vary or {})
+    out = Path(out)
+    runs = sw.runs()
+    text = sw.to_toml()
+    if (out / "sweep.toml").is_file():
+        if Sweep.from_dict(tomllib.loads((out / "sweep.toml").read_text())).to_toml() != text:
+            raise InputError(
+                f"invalid out = {str(out)!r}: it holds another sweep; allowed is the same sweep "
+                "(to resume it) or a new folder"
+            )
+    elif out.exists() and any(out.iterdir()):
+        raise InputError(f"invalid out = {str(out)!r}: the folder exists and is not empty; allowed is a new or empty folder")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.toml").write_text(text, encoding="utf-8")
+
+    results: dict[str, dict[str, Any]] = {}
+    todo = []
+    for r in runs:
+        st = _read_json(out / "runs" / r.path / "status.json")
+        if st.get("state") == "done":
+            results[r.path] = {**st, "skipped": True, "wall_s": 0.0, "rows": _rows(out / "runs" / r.path)}
+        else:
+            todo.append(r)
+    bar = _Progress(out, runs, progress)
+    _write_summary(out, runs, results)
+    if todo:
+        with _backend(client, processes, len(todo)) as backend:
+            pending = {r.path: r for r in todo}
+            # a worker process that dies breaks the local pool: it is restarted, and every
+            # unfinished run resumes from its checkpoint, at most once per run and twice more
+            for attempt in range(len(todo) + 3):
+                futures = {backend.submit(_run_one, str(out / "runs" / r.path), r.scene.to_toml(), r.path): r for r in pending.values()}
+                for r, res in backend.as_completed(futures, lambda: bar.update(results)):
+                    if res is None:  # the worker process died: retried below, then recorded
+                        continue
+                    results[r.path] = res
+                    pending.pop(r.path, None)
+                    _write_summary(out, runs, results)
+                if not pending or not backend.restartable:
+                    break
+                backend.restart()
+            for path in pending:
+                st = _read_json(out / "runs" / path / "status.json")
+                results[path] = {**st, "state": "failed", "error": "its worker process died in every attempt; run the sweep again to resume"}
+            _write_summary(out, runs, results)
+    bar.update(results, final=True)
+    return _summary_table(runs, results)
+
+
+def _summary_rows(runs: list[Run], results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = []
+    for r in runs:
+        res = results.get(r.path, {})
+        rows.append({
+            **dict(r.partition),
+            "state": res.get("state", "pending"),
+            "strain": float(res.get("strain", 0.0)),
+            "collisions": res.get("rows", {}).get("collisions"),
+            "error": res.get("error"),
+            "wall_s": float(res.get("wall_s", 0.0)),
+            "skipped": bool(res.get("skipped", False)),
+        })
+    return rows
+
+
+def _summary_table(runs: list[Run], results: dict[str, dict[str, Any]]) -> pa.Table:
+    return pa.Table.from_pylist(_summary_rows(runs, results))
+
+
+def _write_summary(out: Path, runs: list[Run], results: dict[str, dict[str, Any]]) -> None:
+    rows = [{"partition": r.path, **row} for r, row in zip(runs, _summary_rows(runs, results))]
+    _write_atomic(out / "status.json", lambda p: p.write_text(json.dumps(rows, indent=1)))
+
+
+def scan(out: str | Path, table: str) -> Any:
+    """One table of every run of the sweep in ``out``, as a lazy ``polars.LazyFrame`` with
+    the partitions as columns."""
+    import polars as pl
+
+    from .runner import TABLES
+
+    if table not in TABLES:
+        raise InputError(f"invalid table = {table!r}: allowed is one of {', '.join(TABLES)}")
+    path = Path(out) / table
+    if not path.is_dir():
+        raise InputError(f"invalid table = {table!r}: the sweep in {str(out)!r} did not record it")
+    return pl.scan_parquet(path, hive_partitioning=True)
+
+
+# ---------------------------------------------------------------------- execution backends
+
+
+class _Local:
+    """Local worker processes (spawned: no state shared with the driver)."""
+
+    restartable = True
+
+    def __init__(self, processes: int) -> None:
+        self.processes = processes
+        self.pool = self._new()
+
+    def _new(self) -> cf.ProcessPoolExecutor:
+        return cf.ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"))
+
+    def submit(self, fn: Any, *args: Any) -> cf.Future[Any]:
+        return self.pool.submit(fn, *args)
+
+    def as_completed(self, futures: dict[Any, Run], tick: Any) -> Any:
+        left = set(futures)
+        while left:
+            done, left = cf.wait(left, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+            for f in done:
+                try:
+                    yield futures[f], f.result()
+                except cf.process.BrokenProcessPool:
+                    yield futures[f], None
+            tick()
+
+    def restart(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.pool = self._new()
+
+    def __enter__(self) -> _Local:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _Dask:
+    """A Dask distributed cluster; a worker that dies has its task rescheduled by Dask."""
+
+    restartable = False
+
+    def __init__(self, client: Any) -> None:
+        try:
+            import distributed
+        except ImportError:
+            raise InputError(
+                "invalid client: Dask is not installed; allowed is a distributed.Client or a scheduler "
+                "address with `pip install asm-rs[dask]`"
+            ) from None
+        self.distributed = distributed
+        self.own = isinstance(client, str)
+        self.client = distributed.Client(client) if self.own else client
+
+    def submit(self, fn: Any, *args: Any) -> Any:
+        return self.client.submit(fn, *args, pure=False, key=f"asm-rs-run-{args[2]}-{time.time_ns()}")
+
+    def as_completed(self, futures: dict[Any, Run], tick: Any) -> Any:
+        ac = self.distributed.as_completed(list(futures))
+        while not ac.is_empty():
+            done = ac.next_batch(block=False)
+            if not done:
+                time.sleep(0.5)
+            for f in done:
+                try:
+                    yield futures[f], f.result()
+                except Exception as e:  # KilledWorker after Dask's retries: recorded as failed
+                    yield futures[f], {"state": "failed", "error": f"{type(e).__name__}: {e}"}
+            tick()
+
+    def restart(self) -> None:  # pragma: no cover - not restartable
+        raise NotImplementedError
+
+    def __enter__(self) -> _Dask:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.own:
+            self.client.close()
+
+
+def _backend(client: Any, processes: int | None, n_runs: int) -> _Local | _Dask:
+    if client is not None:
+        return _Dask(client)
+    if processes is not None and (not isinstance(processes, int) or processes < 1):
+        raise InputError(f"invalid processes = {processes!r}: allowed is an integer >= 1")
+    return _Local(min(processes or os.cpu_count() or 1, n_runs))
+
+
+# ---------------------------------------------------------------------- progress
+
+
+class _Progress:
+    """One line on stderr across runs: runs finished and failed, and strain done of the total
+    (read from each run's status.json, which runs update at their checkpoints)."""
+
+    def __init__(self, out: Path, runs: list[Run], enabled: bool) -> None:
+        self.out, self.runs, self.enabled = out, runs, enabled
+        self.total = sum(r.scene.run.strain for r in runs)
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def update(self, results: dict[str, dict[str, Any]], final: bool = False) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (not final and now - self.last < 1.0):
+            return
+        self.last = now
+        done = sum(1 for r in results.values() if r.get("state") == "done")
+        failed = sum(1 for r in results.values() if r.get("state") == "failed")
+        strain = 0.0
+        for r in self.runs:
+            st = results.get(r.path) or _read_json(self.out / "runs" / r.path / "status.json")
+            strain += min(float(st.get("strain", 0.0)), r.scene.run.strain)
+        frac = strain / self.total if self.total > 0 else 1.0
+        wall = now - self.t0
+        eta = wall * (1 - frac) / frac if frac > 0 else math.inf
+        eta_s = "--" if not math.isfinite(eta) else f"{int(eta) // 60}m{int(eta) % 60:02d}s"
+        bar = "#" * int(28 * frac)
+        sys.stderr.write(
+            f"\r[{bar:<28}] runs {done}/{len(self.runs)} done, {failed} failed | strain {strain:.4g}/{self.total:g} | "
+            f"{int(wall) // 60}m{int(wall) % 60:02d}s, eta {eta_s} "
+        )
+        if final:
+            sys.stderr.write("\n")
+        sys.stderr.flush()

@@ -1,0 +1,167 @@
+"""Sweeps: every combination of a template's parameters, on local processes or a Dask
+cluster, into one hive-partitioned dataset per table; a failed run is recorded and the others
+go on; runs killed halfway resume bit for bit; a finished sweep is skipped."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pandas as pd
+import polars as pl
+import pyarrow.parquet as pq
+import pytest
+
+import asm_rs
+from asm_rs import scene as S
+from test_runner import assert_tables_identical
+
+TEMPLATE = S.Scene(
+    system=S.System(dim=2, n=32, seed=1),
+    ensemble=S.EnsembleSpec(kind="pressure", pressure=100.0),
+    prepare=S.Prepare(equilibration_strain=0.02),
+    run=S.RunSpec(strain=0.1, chunk=0.01, checkpoint_every=0.02, flush_rows=10),
+    observables=S.Observables(
+        collisions=S.Collisions(every=1, response=True, pre_state=True),
+        timeseries=S.TimeSeries(interval=0.01),
+    ),
+)
+VARY = {"p": [30.0, 100.0], "seed": [1, 2]}
+TABLES = ("collisions", "timeseries")
+
+
+def tables_of(out, partition):
+    return {t: pq.read_table(out / t / partition) for t in TABLES}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """Each run of the sweep made alone with run_scene."""
+    root = tmp_path_factory.mktemp("alone")
+    out = {}
+    for p in VARY["p"]:
+        for seed in VARY["seed"]:
+            scene = TEMPLATE.with_changes(ensemble={"pressure": p}, system={"seed": seed})
+            d = asm_rs.run_scene(scene, root / f"{p}-{seed}")
+            out[f"p={p!r}/seed={seed}"] = {t: pq.read_table(d / t) for t in TABLES}
+    return out
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "s"
+    summary = asm_rs.sweep(TEMPLATE, VARY, out, processes=2)
+    return out, summary
+
+
+def test_local_sweep_writes_one_hive_dataset_per_table(local_sweep, reference):
+    out, summary = local_sweep
+    rows = summary.to_pylist()
+    assert [(r["p"], r["seed"]) for r in rows] == [(30.0, 1), (30.0, 2), (100.0, 1), (100.0, 2)]
+    assert all(r["state"] == "done" and r["strain"] == pytest.approx(0.1) and not r["skipped"] for r in rows)
+    # each run equals the same scene run alone, bit for bit
+    for partition, alone in reference.items():
+        assert_tables_identical(alone, tables_of(out, partition))
+    # polars (lazily) and pandas read a table of every run, with the partitions as columns
+    lf = asm_rs.scan(out, "collisions")
+    counts = lf.group_by("p", "seed").agg(pl.len()).sort("p", "seed").collect()
+    assert counts["len"].to_list() == [r["collisions"] for r in rows]
+    assert counts.schema["p"] == pl.Float64
+    df = pl.scan_parquet(out / "timeseries", hive_partitioning=True).collect()
+    assert set(df["p"].unique().to_list()) == {30.0, 100.0}
+    pdf = pd.read_parquet(out / "collisions")
+    assert len(pdf) == sum(r["collisions"] for r in rows)
+    # every file carries its own run's scene and the version
+    md = pq.ParquetFile(next((out / "collisions" / "p=30.0" / "seed=2").glob("*.parquet"))).schema_arrow.metadata
+    scene = json.loads(md[b"asm_rs.scene"])
+    assert scene["ensemble"]["pressure"] == 30.0 and scene["system"]["seed"] == 2
+    assert md[b"asm_rs.version"].decode() == asm_rs.__version__
+    # the sweep's status and each run folder
+    status = json.loads((out / "status.json").read_text())
+    assert [s["partition"] for s in status] == ["p=30.0/seed=1", "p=30.0/seed=2", "p=100.0/seed=1", "p=100.0/seed=2"]
+    assert asm_rs.info(out / "runs" / "p=100.0" / "seed=1")["rows"]["collisions"] == rows[2]["collisions"]
+
+
+def test_sweep_again_skips_finished_runs(local_sweep):
+    out, _ = local_sweep
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*.parquet")}
+    again = asm_rs.sweep(TEMPLATE, VARY, out)
+    assert all(r["skipped"] and r["state"] == "done" for r in again.to_pylist())
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.parquet")} == before
+    # another sweep in the same folder is refused
+    with pytest.raises(asm_rs.InputError, match="another sweep"):
+        asm_rs.sweep(TEMPLATE, {"p": [30.0]}, out)
+
+
+def test_failed_run_is_recorded_and_the_others_finish(tmp_path):
+    # N = 3 cannot carry the pressure: that run fails while preparing
+    summary = asm_rs.sweep(TEMPLATE, {"n": [3, 32]}, tmp_path / "s", processes=1).to_pylist()
+    assert summary[0]["state"] == "failed" and "UnreachableError" in summary[0]["error"]
+    assert summary[1]["state"] == "done" and summary[1]["collisions"] > 0
+    st = json.loads((tmp_path / "s" / "runs" / "n=3" / "status.json").read_text())
+    assert st["state"] == "failed" and "box_length" in st["error"]
+    # running it again retries the failed run (and fails the same way) and skips the other
+    again = asm_rs.sweep(TEMPLATE, {"n": [3, 32]}, tmp_path / "s", processes=1).to_pylist()
+    assert again[0]["state"] == "failed" and not again[0]["skipped"] and again[1]["skipped"]
+
+
+def test_cli_sweep_with_workers_killed_halfway(tmp_path, reference):
+    """Every worker process is killed (SIGKILL) at strain 0.05 of its run; the sweep restarts
+    the pool and each run resumes from its checkpoint, ending as if never interrupted."""
+    (tmp_path / "template.toml").write_text(TEMPLATE.to_toml())
+    (tmp_path / "sweep.toml").write_text('scene = "template.toml"\n[vary]\np = [30.0, 100.0]\nseed = [1, 2]\n')
+    env = dict(os.environ, ASM_RS_TEST_SIGNAL_AT="KILL:0.05")
+    cmd = [sys.executable, "-m", "asm_rs", "sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "s"), "--processes", "2"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count(" done ") == 4, r.stdout
+    for partition, alone in reference.items():
+        assert_tables_identical(alone, tables_of(tmp_path / "s", partition))
+        resumes = json.loads((tmp_path / "s" / "runs" / partition / "status.json").read_text())["resumes"]
+        # killed (or lost with the pool) before 0.05, then resumed; a resumed run can be lost
+        # again with the pool when another run's worker dies, later
+        assert resumes and 0.0 < resumes[0] <= 0.05
+    assert "runs 4/4 done" in r.stderr  # the progress line
+    r = subprocess.run(cmd + ["-q"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and r.stdout == ""
+
+
+def test_dask_local_cluster_with_a_failing_run_and_a_killed_worker(tmp_path, reference):
+    distributed = pytest.importorskip("distributed")
+    # the worker process kills itself at strain 0.05 of each run it starts; Dask restarts it
+    # and reschedules the task, which resumes the run from its checkpoint
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  env={"ASM_RS_TEST_SIGNAL_AT": "KILL:0.05"}) as cluster, \
+            distributed.Client(cluster) as client:
+        summary = asm_rs.sweep(TEMPLATE, {"p": [30.0, 100.0], "n": [3, 32]}, tmp_path / "s", client=client).to_pylist()
+    states = {(r["p"], r["n"]): r["state"] for r in summary}
+    assert states == {(30.0, 3): "failed", (30.0, 32): "done", (100.0, 3): "failed", (100.0, 32): "done"}
+    for p in (30.0, 100.0):
+        alone = reference[f"p={p!r}/seed=1"]
+        assert_tables_identical(alone, tables_of(tmp_path / "s", f"p={p!r}/n=32"))
+        st = json.loads((tmp_path / "s" / "runs" / f"p={p!r}" / "n=32" / "status.json").read_text())
+        assert st["resumes"] == [pytest.approx(0.04)]  # killed at 0.05, resumed from 0.04
+
+
+@pytest.mark.parametrize("vary, match", [
+    ({"q": [1]}, "vary.q"),
+    ({"p": []}, "non-empty list"),
+    ({"p": [10.0, 10.0]}, "given twice"),
+    ({"p": [-1.0]}, r"p = -1.0.*pressure"),
+    ({"system.nope": [1]}, "nope"),
+    ({"system.sizes": ["a/b"]}, "without '/'"),
+])
+def test_bad_sweeps_name_what_is_wrong(vary, match, tmp_path):
+    with pytest.raises(asm_rs.InputError, match=match):
+        asm_rs.sweep(TEMPLATE, vary, tmp_path / "s")
+    assert not (tmp_path / "s").exists()
+
+
+def test_sweep_file_round_trip(tmp_path):
+    sw = asm_rs.Sweep.build(TEMPLATE, {"p": [30.0, 100.0], "run.strain": [0.05]})
+    (tmp_path / "s.toml").write_text(sw.to_toml())
+    back = asm_rs.Sweep.load(tmp_path / "s.toml")
+    assert back == sw
+    assert [r.path for r in back.runs()] == ["p=30.0/strain=0.05", "p=100.0/strain=0.05"]
+    with pytest.raises(asm_rs.InputError, match="exactly one of"):
+        asm_rs.Sweep.from_dict({"vary": {"p": [1.0]}})
