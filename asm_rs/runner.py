@@ -509,8 +509,8 @@ def run_scene(
     if resume and (out / "checkpoint.npz").is_file():
         sim, meta = _load_checkpoint(out)
         run = _Run(scene, out, sim, meta["parts"], meta)
-        for t in run.tables.values():
-            t.truncate()
+        for table in run.tables.values():
+            table.truncate()
         st = json.loads((out / "status.json").read_text())
         if st.get("state") != "done":
             _status(out, **{**st, "resumes": [*st.get("resumes", []), sim.strain]})

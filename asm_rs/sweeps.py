@@ -5,6 +5,8 @@
 A sweep file names a template scene and the values of each parameter::
 
     scene = "default_2d.toml"     # relative to this file; or the scene inline as [template]
+    [set]
+    "run.strain" = 0.5            # scene fields changed for every run (optional)
     [vary]
     p = [10.0, 100.0, 1000.0]     # short names: p, phi, seed, n, dim
     seed = [1, 2, 3]
@@ -102,11 +104,8 @@ class Sweep:
         names = set()
         for key, values in vary.items():
             field = ALIASES.get(key, key)
-            if field.count(".") < 1:
-                raise InputError(
-                    f"invalid vary.{key}: allowed is a short name ({', '.join(ALIASES)}) or a scene field "
-                    "by its dotted path, e.g. \"run.strain\""
-                )
+            if "." not in field:
+                _assign({}, field, None, f"vary.{key}")  # raises, naming what is allowed
             name = key if key in ALIASES else field.rsplit(".", 1)[1]
             if name in names:
                 raise InputError(f"invalid vary.{key}: partition name {name!r} is given twice")
@@ -139,12 +138,23 @@ class Sweep:
     def from_dict(cls, data: Mapping[str, Any], base: str | Path = ".") -> Sweep:
         """The structure of the sweep file: ``scene`` (a path relative to ``base``) or
         ``template`` (the scene inline), and ``vary``."""
-        unknown = set(data) - {"scene", "template", "vary"}
+        unknown = set(data) - {"scene", "template", "set", "vary"}
         if unknown:
-            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, vary")
+            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary")
         if ("scene" in data) == ("template" in data):
             raise InputError("invalid sweep: give exactly one of scene = \"FILE.toml\" and [template]")
-        template: Any = data["template"] if "template" in data else Path(base) / str(data["scene"])
+        template = Scene.from_dict(data["template"]) if "template" in data else Scene.load(Path(base) / str(data["scene"]))
+        changes = data.get("set", {})
+        if not isinstance(changes, Mapping):
+            raise InputError(f"invalid sweep set = {changes!r}: allowed is a table of field = value")
+        if changes:
+            d = template.to_dict()
+            for key, value in changes.items():
+                _assign(d, ALIASES.get(key, key), value, f"set.{key}")
+            try:
+                template = Scene.from_dict(d)
+            except InputError as e:
+                raise InputError(f"invalid sweep set: {e}") from None
         return cls.build(template, data.get("vary", {}))
 
     def runs(self) -> list[Run]:
@@ -154,14 +164,7 @@ class Sweep:
             d = self.template.to_dict()
             partition = []
             for (key, _), value in zip(self.vary, combo):
-                field = ALIASES.get(key, key)
-                *sections, leaf = field.split(".")
-                node = d
-                for sec in sections:
-                    node = node.setdefault(sec, {})
-                    if not isinstance(node, dict):
-                        raise InputError(f"invalid vary.{key}: {field!r} is not a scene field")
-                node[leaf] = value
+                leaf = _assign(d, ALIASES.get(key, key), value, f"vary.{key}")
                 partition.append((key if key in ALIASES else leaf, value))
             try:
                 scene = Scene.from_dict(d)
@@ -183,6 +186,23 @@ class Sweep:
         vary = "\n".join(f"{json.dumps(k)} = [{', '.join(_toml_value(v) for v in vals)}]" for k, vals in self.vary)
         body = "\n".join("[template." + line[1:] if line.startswith("[") else line for line in self.template.to_toml().splitlines())
         return f"[vary]\n{vary}\n\n{body}\n"
+
+
+def _assign(d: dict[str, Any], field: str, value: Any, where: str) -> str:
+    """Sets the dotted scene ``field`` in the nested dict ``d``; returns its last part."""
+    *sections, leaf = field.split(".")
+    if not sections:
+        raise InputError(
+            f"invalid {where}: allowed is a short name ({', '.join(ALIASES)}) or a scene field by "
+            "its dotted path, e.g. \"run.strain\""
+        )
+    node = d
+    for sec in sections:
+        node = node.setdefault(sec, {})
+        if not isinstance(node, dict):
+            raise InputError(f"invalid {where}: {field!r} is not a scene field")
+    node[leaf] = value
+    return leaf
 
 
 # ---------------------------------------------------------------------- one run (on a worker)

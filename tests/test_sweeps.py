@@ -165,3 +165,16 @@ def test_sweep_file_round_trip(tmp_path):
     assert [r.path for r in back.runs()] == ["p=30.0/strain=0.05", "p=100.0/strain=0.05"]
     with pytest.raises(asm_rs.InputError, match="exactly one of"):
         asm_rs.Sweep.from_dict({"vary": {"p": [1.0]}})
+    # [set] changes the template for every run, without a partition level
+    d = {"template": TEMPLATE.to_dict(), "set": {"run.strain": 0.05}, "vary": {"seed": [1, 2]}}
+    sw = asm_rs.Sweep.from_dict(d)
+    assert [r.path for r in sw.runs()] == ["seed=1", "seed=2"] and sw.template.run.strain == 0.05
+    with pytest.raises(asm_rs.InputError, match=r"set.*strain"):
+        asm_rs.Sweep.from_dict({**d, "set": {"run.strain": -1.0}})
+
+
+@pytest.mark.parametrize("name, n_runs", [("quick_2d", 6), ("seed_3d", 5)])
+def test_example_sweeps_load(name, n_runs):
+    root = os.path.join(os.path.dirname(__file__), "..", "examples", "sweeps")
+    sw = asm_rs.Sweep.load(os.path.join(root, f"{name}.toml"))
+    assert len(sw.runs()) == n_runs
