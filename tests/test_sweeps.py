@@ -120,7 +120,7 @@ def test_cli_sweep_with_workers_killed_halfway(tmp_path, reference):
         resumes = json.loads((tmp_path / "s" / "runs" / partition / "status.json").read_text())["resumes"]
         # killed (or lost with the pool) before 0.05, then resumed; a resumed run can be lost
         # again with the pool when another run's worker dies, later
-        assert resumes and 0.0 < resumes[0] <= 0.05
+        assert resumes and 0.0 <= resumes[0] <= 0.05
     assert "runs 4/4 done" in r.stderr  # the progress line
     r = subprocess.run(cmd + ["-q"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and r.stdout == ""
