@@ -375,25 +375,30 @@ class _Run:
         o = self.scene.observables.velocity_correlation
         assert o is not None
         v = self.sim.nonaffine_velocities
-        rows: dict[str, list[float]] = {"origin": [], "strain": [], "lag": [], "c": []}
+        rows: dict[str, list[float]] = {"origin": [], "strain": [], "lag": [], "c": [], "vna2_origin": [], "vna2": []}
+        vv = float(np.sum(v * v))
+
+        def row(origin: float, lag: float, ref: np.ndarray) -> None:
+            # the seed's C(γ0, γ) = <V0|V> / sqrt(<V0|V0><V|V>) (its appendix C)
+            norm = float(np.sum(ref * ref))
+            rows["origin"].append(origin)
+            rows["strain"].append(t)
+            rows["lag"].append(lag)
+            rows["c"].append(float(np.sum(ref * v)) / math.sqrt(norm * vv) if norm * vv > 0 else float("nan"))
+            rows["vna2_origin"].append(norm)
+            rows["vna2"].append(vv)
+
         for origin, ref in list(self.vc_refs.items()):
             lag = t - origin
             if lag > o.window * (1 + 1e-9):
                 del self.vc_refs[origin]
                 continue
             if _on_grid(lag, o.interval):
-                norm = float(np.sum(ref * ref))
-                rows["origin"].append(origin)
-                rows["strain"].append(t)
-                rows["lag"].append(lag)
-                rows["c"].append(float(np.sum(ref * v)) / norm if norm > 0 else float("nan"))
+                row(origin, lag, ref)
         if _on_grid(t, o.origin_every):
             origin = round(t / o.origin_every) * o.origin_every
             self.vc_refs[origin] = v.copy()
-            rows["origin"].append(origin)
-            rows["strain"].append(t)
-            rows["lag"].append(0.0)
-            rows["c"].append(1.0)
+            row(origin, 0.0, v)
         if rows["c"]:
             self.tables["velocity_correlation"].append(pa.table(rows))
 

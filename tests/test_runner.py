@@ -120,7 +120,12 @@ def test_table_contents_follow_the_model(full_run):
     snaps = pl.read_parquet(full_run / "snapshots")
     assert sorted(snaps["strain"].unique().round(9).to_list()) == [0.0, 0.1, 0.2, 0.3]
     vc = pl.read_parquet(full_run / "velocity_correlation")
-    assert (vc.filter(pl.col("lag") == 0)["c"] == 1.0).all()
+    assert np.allclose(vc.filter(pl.col("lag") == 0)["c"].to_numpy(), 1.0, rtol=0, atol=1e-15)
+    # the norms are those of the timeseries at the same strains; |c| <= 1 (Cauchy-Schwarz)
+    ts = pl.read_parquet(full_run / "timeseries").with_columns(pl.col("strain").round(9))
+    both = vc.with_columns(pl.col("strain").round(9)).join(ts.select("strain", pl.col("vna2").alias("ts_vna2")), on="strain")
+    assert len(both) > 10 and np.allclose(both["vna2"], both["ts_vna2"], rtol=1e-12)
+    assert (vc["c"].abs() <= 1.0 + 1e-12).all()
     assert vc["lag"].max() <= 0.03 + 1e-12
 
 
