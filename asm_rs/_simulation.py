@@ -188,6 +188,23 @@ class Simulation:
             )
         )
 
+    def prepare_from(
+        self, *, pressure: float, max_compression_rate: float = 0.1, equilibration_strain: float = 1.0
+    ) -> Simulation:
+        """Brings this constant-pressure state to another ``pressure``: compressed under shear
+        at most at ``max_compression_rate`` until the target is reached (or dilated), then
+        sheared by ``equilibration_strain``; the strain restarts at 0 with an empty event log.
+        A ladder of pressures prepared this way costs far less near jamming than
+        :meth:`prepare` from random for each. Returns ``self``."""
+        if self.ensemble != "pressure":
+            raise InputError(f"invalid ensemble = {self.ensemble!r}: allowed is a constant-pressure state")
+        self._sim.prepare_from(
+            _finite_number(pressure, "pressure"),
+            _finite_number(max_compression_rate, "max_compression_rate"),
+            _finite_number(equilibration_strain, "equilibration_strain"),
+        )
+        return self
+
     # ------------------------------------------------------------------ dynamics
 
     def run(self, strain: float) -> Simulation:

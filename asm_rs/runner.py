@@ -127,6 +127,13 @@ class _Progress:
     ev0: int = 0
     strain0: float = 0.0
     last: float = 0.0
+    collisions: int | None = None
+    run: Any = None
+    c0: int = 0
+
+    def __post_init__(self) -> None:
+        if self.run is not None:
+            self.c0 = self.run.n_collisions
 
     def update(self, sim: Simulation, final: bool = False) -> None:
         now = time.perf_counter()
@@ -138,6 +145,13 @@ class _Progress:
         rate = (sim.n_events - self.ev0) / wall
         speed = (sim.strain - self.strain0) / wall
         eta = (self.total - sim.strain) / speed if speed > 0 else float("inf")
+        if self.collisions is not None and self.run is not None:
+            # a sample-size target: whichever end comes first
+            n = self.run.n_collisions
+            if n / self.collisions > done:
+                done = min(n / self.collisions, 1.0)
+                gained = n - self.c0
+                eta = wall * (self.collisions - n) / gained if gained > 0 else float("inf")
         z = 2 * len(sim.forces) / sim.n
         bar = "#" * int(28 * done)
         eta_s = "--" if not math.isfinite(eta) else f"{int(eta) // 60}m{int(eta) % 60:02d}s"
@@ -208,7 +222,7 @@ class _Run:
         total = self.scene.run.strain
         while True:
             t = self.sim.strain
-            if t >= total * (1 - 1e-12):
+            if t >= total * (1 - 1e-12) or self.enough():
                 return
             grids = [self.scene.run.chunk, self.scene.run.checkpoint_every]
             o = self.scene.observables
@@ -232,6 +246,11 @@ class _Run:
             self._snapshot()
         if o.velocity_correlation is not None:
             self._velocity_correlation(t)
+
+    def enough(self) -> bool:
+        """Whether the run has logged the collisions its scene asks for (``run.collisions``)."""
+        n = self.scene.run.collisions
+        return n is not None and self.n_collisions >= n
 
     def checkpoint_due(self, t: float) -> bool:
         return _on_grid(t, self.scene.run.checkpoint_every) or t >= self.scene.run.strain * (1 - 1e-12)
@@ -446,8 +465,10 @@ def _load_checkpoint(out: Path) -> tuple[Simulation, dict[str, Any]]:
     return Simulation.restore(state), meta
 
 
-def _prepare(scene: Scene) -> Simulation:
+def _prepare(scene: Scene, out: Path) -> Simulation:
     s, e = scene.system, scene.ensemble
+    if scene.prepare.start_from is not None:
+        return _prepare_from(scene, out / scene.prepare.start_from)
     return Simulation.prepare(
         dim=s.dim,
         n=s.n,
@@ -460,6 +481,28 @@ def _prepare(scene: Scene) -> Simulation:
         equilibration_strain=scene.prepare.equilibration_strain,
         accuracy=dict(vars(scene.accuracy)),  # type: ignore[arg-type]
     )
+
+
+def _prepare_from(scene: Scene, src: Path) -> Simulation:
+    """The final state of the run in ``src`` brought to this scene's pressure and accuracy."""
+    where = f"scene.prepare.start_from = {scene.prepare.start_from!r}"
+    status = json.loads((src / "status.json").read_text()) if (src / "status.json").is_file() else {}
+    if status.get("state") != "done" or not (src / "checkpoint.npz").is_file():
+        raise InputError(f"invalid {where}: {str(src)!r} holds no finished run; allowed is the folder of a finished run")
+    other = Scene.load(src / "scene.toml")
+    if other.system != scene.system:
+        raise InputError(f"invalid {where}: its system {other.system} differs from {scene.system}; allowed is a run of the same system")
+    e = scene.ensemble
+    if e.kind != "pressure" or e.pressure is None:
+        raise InputError(f"invalid {where}: allowed only at constant pressure (scene.ensemble.kind = \"pressure\")")
+    sim, _ = _load_checkpoint(src)
+    state = sim.save_state()
+    acc = vars(scene.accuracy)
+    state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol")]
+    state["solver"] = acc["solver"]
+    sim = Simulation.restore(state)
+    return sim.prepare_from(pressure=e.pressure, max_compression_rate=e.max_compression_rate,
+                            equilibration_strain=scene.prepare.equilibration_strain)
 
 
 def table_dir(out: str | Path, table: str) -> Path:
@@ -525,13 +568,13 @@ def run_scene(
         _status(out, state="preparing", strain=0.0)
         if progress:
             sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n} ...\n")
-        sim = _prepare(scene)
+        sim = _prepare(scene, out)
         run = _Run(scene, out, sim, {}, {})
         sim.canonicalize()
         run.at_stop(0.0)
         run.checkpoint()
 
-    bar = _Progress(scene.run.strain, progress, ev0=sim.n_events, strain0=sim.strain)
+    bar = _Progress(scene.run.strain, progress, ev0=sim.n_events, strain0=sim.strain, collisions=scene.run.collisions, run=run)
     interrupted = False
 
     def on_sigint(signum: int, frame: Any) -> None:
@@ -558,7 +601,7 @@ def run_scene(
                 hook_at = "inf"
             if run.checkpoint_due(t) or interrupted:
                 run.checkpoint()
-                _status(out, state="running", strain=sim.strain, stats=sim.stats())
+                _status(out, state="running", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
             bar.update(sim)
             if interrupted:
                 bar.update(sim, final=True)
@@ -568,7 +611,7 @@ def run_scene(
                 return out
         bar.update(sim, final=True)
         run.checkpoint()
-        _status(out, state="done", strain=sim.strain, stats=sim.stats())
+        _status(out, state="done", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
     finally:
         if old is not None:
             signal.signal(signal.SIGINT, old)

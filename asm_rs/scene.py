@@ -108,6 +108,10 @@ class Prepare:
 
     #: strain sheared at the target before the run starts
     equilibration_strain: float = 1.0
+    #: a run folder (relative to this run's folder) whose final state is the start instead of
+    #: a random one, brought to this scene's pressure (``Simulation.prepare_from``): a ladder
+    #: of pressures near jamming without a compression from random for each
+    start_from: str | None = None
 
     _checks = {"equilibration_strain": (_nonneg, "a finite number >= 0")}
 
@@ -117,6 +121,9 @@ class RunSpec:
     """Run length and the runner's cadence (all in strain)."""
 
     strain: float = 1.0
+    #: the run also ends at the first stop (a multiple of ``chunk``) with at least this many
+    #: collisions logged, if set: a sample size rather than a strain window
+    collisions: int | None = None
     #: the runner stops at every multiple of this (progress, Ctrl-C, flushing)
     chunk: float = 0.01
     #: checkpoint interval (a multiple of it is where ``--resume`` restarts)
@@ -129,6 +136,7 @@ class RunSpec:
         "chunk": (_positive, "a finite number > 0"),
         "checkpoint_every": (_positive, "a finite number > 0"),
         "flush_rows": (lambda v: v >= 1, "an integer >= 1"),
+        "collisions": (lambda v: v >= 1, "an integer >= 1"),
     }
 
 

@@ -12,6 +12,9 @@ A sweep file names a template scene and the values of each parameter::
     seed = [1, 2, 3]
     "run.strain" = [0.5]          # or any scene field by its dotted path (partition: strain)
 
+and, optionally, ``ladder = "p"``: each run after the first pressure starts from the end of
+the run at the previous pressure (same other parameters) instead of from a random packing.
+
 Layout of a sweep folder::
 
     DIR/sweep.toml                          the sweep, as validated
@@ -69,6 +72,8 @@ class Run:
 
     partition: tuple[tuple[str, Any], ...]
     scene: Scene
+    #: the run this one starts from, on a ladder of pressures (its partition path)
+    after: str | None = None
 
     @property
     def path(self) -> str:
@@ -90,9 +95,12 @@ class Sweep:
 
     template: Scene
     vary: tuple[tuple[str, tuple[Any, ...]], ...]
+    #: "p": the pressures form a ladder, each run starting from the end of the run at the
+    #: previous pressure (``prepare.start_from``) instead of from random
+    ladder: str | None = None
 
     @classmethod
-    def build(cls, template: Scene | str | Path | Mapping[str, Any], vary: Mapping[str, Sequence[Any]]) -> Sweep:
+    def build(cls, template: Scene | str | Path | Mapping[str, Any], vary: Mapping[str, Sequence[Any]], ladder: str | None = None) -> Sweep:
         """Validates a template (a Scene, a TOML path or a dict) and the parameters."""
         if isinstance(template, Mapping):
             template = Scene.from_dict(dict(template))
@@ -118,7 +126,12 @@ class Sweep:
             if len(set(map(_hive_value, values))) != len(values):
                 raise InputError(f"invalid vary.{key} = {list(values)!r}: a value is given twice")
             items.append((key, tuple(values)))
-        sw = cls(template, tuple(items))
+        if ladder is not None:
+            if ladder != "p" or "p" not in vary:
+                raise InputError(f"invalid ladder = {ladder!r}: allowed is \"p\", with p among the parameters to vary")
+            if template.ensemble.kind != "pressure":
+                raise InputError("invalid ladder = \"p\": allowed only at constant pressure (template ensemble.kind = \"pressure\")")
+        sw = cls(template, tuple(items), ladder)
         sw.runs()  # every combination must be a valid scene
         return sw
 
@@ -138,9 +151,9 @@ class Sweep:
     def from_dict(cls, data: Mapping[str, Any], base: str | Path = ".") -> Sweep:
         """The structure of the sweep file: ``scene`` (a path relative to ``base``) or
         ``template`` (the scene inline), and ``vary``."""
-        unknown = set(data) - {"scene", "template", "set", "vary"}
+        unknown = set(data) - {"scene", "template", "set", "vary", "ladder"}
         if unknown:
-            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary")
+            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary, ladder")
         if ("scene" in data) == ("template" in data):
             raise InputError("invalid sweep: give exactly one of scene = \"FILE.toml\" and [template]")
         template = Scene.from_dict(data["template"]) if "template" in data else Scene.load(Path(base) / str(data["scene"]))
@@ -155,7 +168,7 @@ class Sweep:
                 template = Scene.from_dict(d)
             except InputError as e:
                 raise InputError(f"invalid sweep set: {e}") from None
-        return cls.build(template, data.get("vary", {}))
+        return cls.build(template, data.get("vary", {}), data.get("ladder"))
 
     def runs(self) -> list[Run]:
         """Every combination of the values, in the order of the parameters."""
@@ -179,13 +192,29 @@ class Sweep:
                     node = node[part]
                 partition[j] = (partition[j][0], node)
             out.append(Run(tuple(partition), scene))
-        return out
+        if self.ladder is None:
+            return out
+        # each run after the first pressure starts from the run at the previous one, with the
+        # same other parameters
+        j = [k for k, _ in self.vary].index("p")
+        last: dict[tuple[Any, ...], Run] = {}
+        chained = []
+        for r in out:  # for fixed other parameters, the pressures come in their given order
+            key = tuple(v for i, (_, v) in enumerate(r.partition) if i != j)
+            prev = last.get(key)
+            if prev is not None:
+                rel = "/".join([".."] * len(Path(r.path).parts) + [prev.path])
+                r = Run(r.partition, r.scene.with_changes(prepare={"start_from": rel}), prev.path)
+            last[key] = r
+            chained.append(r)
+        return chained
 
     def to_toml(self) -> str:
         """The sweep with its template inline (read back by :meth:`from_dict` to an equal sweep)."""
         vary = "\n".join(f"{json.dumps(k)} = [{', '.join(_toml_value(v) for v in vals)}]" for k, vals in self.vary)
         body = "\n".join("[template." + line[1:] if line.startswith("[") else line for line in self.template.to_toml().splitlines())
-        return f"[vary]\n{vary}\n\n{body}\n"
+        head = f"ladder = {json.dumps(self.ladder)}\n\n" if self.ladder else ""
+        return f"{head}[vary]\n{vary}\n\n{body}\n"
 
 
 def _assign(d: dict[str, Any], field: str, value: Any, where: str) -> str:
@@ -294,26 +323,53 @@ def sweep(
     _write_summary(out, runs, results)
     if todo:
         with _backend(client, processes, len(todo)) as backend:
-            pending = {r.path: r for r in todo}
-            # a worker process that dies breaks the local pool: it is restarted, and every
-            # unfinished run resumes from its checkpoint, at most once per run and twice more
-            for attempt in range(len(todo) + 3):
-                futures = {backend.submit(_run_one, str(out / "runs" / r.path), r.scene.to_toml(), r.path): r for r in pending.values()}
-                for r, res in backend.as_completed(futures, lambda: bar.update(results)):
-                    if res is None:  # the worker process died: retried below, then recorded
-                        continue
-                    results[r.path] = res
-                    pending.pop(r.path, None)
-                    _write_summary(out, runs, results)
-                if not pending or not backend.restartable:
-                    break
-                backend.restart()
-            for path in pending:
-                st = _read_json(out / "runs" / path / "status.json")
-                results[path] = {**st, "state": "failed", "error": "its worker process died in every attempt; run the sweep again to resume"}
-            _write_summary(out, runs, results)
+            _drive(backend, out, runs, todo, results, bar)
     bar.update(results, final=True)
     return _summary_table(runs, results)
+
+
+def _drive(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[Run], results: dict[str, dict[str, Any]], bar: _Progress) -> None:
+    """Submits each run once its predecessor on a ladder (if any) is done, and collects them.
+    A local worker process that dies breaks the pool: it is restarted and the runs it held
+    resume from their checkpoints (at most once per run, and twice more)."""
+    pending = {r.path: r for r in todo}
+    flying: dict[Any, Run] = {}
+    restarts, broken = 0, False
+    while pending or flying:
+        for path, r in list(pending.items()):
+            before = results.get(r.after or "", {}).get("state") if r.after else "done"
+            if before == "done":
+                flying[backend.submit(_run_one, str(out / "runs" / path), r.scene.to_toml(), path)] = r
+                del pending[path]
+            elif before == "failed":
+                results[path] = {"state": "failed", "error": f"not run: the run it starts from ({r.after}) failed"}
+                del pending[path]
+        done = [f for f in flying if f.done()]
+        if not done:
+            time.sleep(0.2)
+            bar.update(results)
+            continue
+        for f in done:
+            r = flying.pop(f)
+            try:
+                results[r.path] = f.result()
+            except cf.process.BrokenProcessPool:
+                broken = True
+                pending[r.path] = r
+            except Exception as e:  # Dask's KilledWorker after its retries
+                results[r.path] = {"state": "failed", "error": f"{type(e).__name__}: {e}"}
+        _write_summary(out, runs, results)
+        if broken and not flying:
+            broken = False
+            restarts += 1
+            if restarts > len(todo) + 2:
+                for path in pending:
+                    st = _read_json(out / "runs" / path / "status.json")
+                    results[path] = {**st, "state": "failed", "error": "its worker process died in every attempt; run the sweep again to resume"}
+                pending.clear()
+            else:
+                backend.restart()
+    _write_summary(out, runs, results)
 
 
 def _summary_rows(runs: list[Run], results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -362,8 +418,6 @@ def scan(out: str | Path, table: str) -> Any:
 class _Local:
     """Local worker processes (spawned: no state shared with the driver)."""
 
-    restartable = True
-
     def __init__(self, processes: int) -> None:
         self.processes = processes
         self.pool = self._new()
@@ -373,17 +427,6 @@ class _Local:
 
     def submit(self, fn: Any, *args: Any) -> cf.Future[Any]:
         return self.pool.submit(fn, *args)
-
-    def as_completed(self, futures: dict[Any, Run], tick: Any) -> Any:
-        left = set(futures)
-        while left:
-            done, left = cf.wait(left, timeout=0.5, return_when=cf.FIRST_COMPLETED)
-            for f in done:
-                try:
-                    yield futures[f], f.result()
-                except cf.process.BrokenProcessPool:
-                    yield futures[f], None
-            tick()
 
     def restart(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
@@ -399,8 +442,6 @@ class _Local:
 class _Dask:
     """A Dask distributed cluster; a worker that dies has its task rescheduled by Dask."""
 
-    restartable = False
-
     def __init__(self, client: Any) -> None:
         try:
             import distributed
@@ -409,27 +450,13 @@ class _Dask:
                 "invalid client: Dask is not installed; allowed is a distributed.Client or a scheduler "
                 "address with `pip install asm-rs[dask]`"
             ) from None
-        self.distributed = distributed
         self.own = isinstance(client, str)
         self.client = distributed.Client(client) if self.own else client
 
     def submit(self, fn: Any, *args: Any) -> Any:
         return self.client.submit(fn, *args, pure=False, key=f"asm-rs-run-{args[2]}-{time.time_ns()}")
 
-    def as_completed(self, futures: dict[Any, Run], tick: Any) -> Any:
-        ac = self.distributed.as_completed(list(futures))
-        while not ac.is_empty():
-            done = ac.next_batch(block=False)
-            if not done:
-                time.sleep(0.5)
-            for f in done:
-                try:
-                    yield futures[f], f.result()
-                except Exception as e:  # KilledWorker after Dask's retries: recorded as failed
-                    yield futures[f], {"state": "failed", "error": f"{type(e).__name__}: {e}"}
-            tick()
-
-    def restart(self) -> None:  # pragma: no cover - not restartable
+    def restart(self) -> None:  # pragma: no cover - Dask reschedules by itself
         raise NotImplementedError
 
     def __enter__(self) -> _Dask:

@@ -226,3 +226,37 @@ def test_engine_error_mid_run_keeps_what_was_written(tmp_path, monkeypatch):
                 assert df["strain"].max() <= 0.12 + 1e-12, name
     assert pl.read_parquet(out / "collisions").height > 0
     assert "singular" in pl.read_parquet(out / "collisions").columns
+
+
+def test_ladder_of_pressures_starts_from_the_previous_run(full_run, tmp_path):
+    """prepare.start_from: a run at p = 100 from the end of the p = 10 run (same system)."""
+    scene = SCENE.with_changes(ensemble={"pressure": 100.0}, run={"strain": 0.05},
+                               prepare={"start_from": str(full_run.resolve()), "equilibration_strain": 0.05})
+    out = asm_rs.run_scene(scene, tmp_path / "p100")
+    ts = pl.read_parquet(out / "timeseries")
+    assert ts["strain"][0] == 0.0 and np.allclose(ts["pressure"], 100.0, rtol=1e-8)
+    # the start: the p = 10 run's final state, compressed (its φ is below the new one's)
+    assert ts["phi"][0] > pl.read_parquet(full_run / "timeseries")["phi"][-1]
+    assert S.Scene.load(out / "scene.toml").prepare.start_from == str(full_run.resolve())
+    bad = [
+        (scene.with_changes(system={"n": 65}), "same system"),
+        (scene.with_changes(prepare={"start_from": str(tmp_path / "nope")}), "no finished run"),
+    ]
+    for k, (sc, match) in enumerate(bad):
+        with pytest.raises(asm_rs.InputError, match=match):
+            asm_rs.run_scene(sc, tmp_path / f"bad{k}")
+    sim = asm_rs.Simulation.prepare(dim=2, n=16, phi=0.5, seed=1, equilibration_strain=0.0)
+    with pytest.raises(asm_rs.InputError, match="constant-pressure"):
+        sim.prepare_from(pressure=10.0)
+
+
+def test_run_ends_at_a_number_of_collisions(tmp_path):
+    scene = SCENE.with_changes(run={"strain": 1.0, "collisions": 50, "checkpoint_every": 0.02})
+    out = asm_rs.run_scene(scene, tmp_path / "c")
+    st = json.loads((out / "status.json").read_text())
+    n = len(pl.read_parquet(out / "collisions"))
+    assert st["state"] == "done" and st["collisions"] == n and 50 <= n < 80
+    assert st["strain"] < 0.2  # long before the strain bound
+    # resuming a finished run leaves it as it is
+    asm_rs.run_scene(None, out, resume=True)
+    assert len(pl.read_parquet(out / "collisions")) == n

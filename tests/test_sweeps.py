@@ -178,3 +178,29 @@ def test_example_sweeps_load(name, n_runs):
     root = os.path.join(os.path.dirname(__file__), "..", "examples", "sweeps")
     sw = asm_rs.Sweep.load(os.path.join(root, f"{name}.toml"))
     assert len(sw.runs()) == n_runs
+
+
+def test_pressure_ladder_starts_each_run_from_the_previous_pressure(tmp_path):
+    template = TEMPLATE.with_changes(system={"n": 64})
+    summary = asm_rs.sweep(asm_rs.Sweep.build(template, {"seed": [1, 2], "p": [10.0, 100.0, 1000.0]}, ladder="p"),
+                           out=tmp_path / "s", processes=2).to_pylist()
+    assert all(r["state"] == "done" for r in summary)
+    for seed in (1, 2):
+        prev = None
+        for p in (10.0, 100.0, 1000.0):
+            part = f"seed={seed}/p={p!r}"
+            scene = asm_rs.Scene.load(tmp_path / "s" / "runs" / part / "scene.toml")
+            ts = pl.read_parquet(tmp_path / "s" / "timeseries" / part)
+            assert (ts["pressure"] - p).abs().max() <= 1e-8 * p
+            if prev is None:
+                assert scene.prepare.start_from is None
+            else:
+                assert scene.prepare.start_from == f"../../{prev[0]}"
+                assert ts["phi"][0] > prev[1]  # compressed from the previous pressure's end
+            prev = (part, ts["phi"][-1])
+    # a ladder whose first rung fails does not run the rest
+    bad = asm_rs.sweep(asm_rs.Sweep.build(TEMPLATE.with_changes(system={"n": 3}), {"p": [10.0, 100.0]}, ladder="p"),
+                       out=tmp_path / "bad", processes=1).to_pylist()
+    assert bad[0]["state"] == "failed" and bad[1]["state"] == "failed" and "not run" in bad[1]["error"]
+    with pytest.raises(asm_rs.InputError, match="ladder"):
+        asm_rs.Sweep.build(TEMPLATE, {"seed": [1]}, ladder="p")

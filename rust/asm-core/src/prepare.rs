@@ -273,6 +273,54 @@ where
     }
 }
 
+/// Compresses under shear at the capped rate until the pressure constraint takes over (within
+/// `budget` strain), then sets the run's cap.
+fn compress_to_pressure<const D: usize>(sim: &mut Simulation<D>, target: f64, rate: f64, budget: f64) -> Result<()>
+where
+    Dim<D>: BroadPhase,
+{
+    let start = sim.strain();
+    while sim.dilation_rate() <= -rate {
+        if sim.strain() - start > budget {
+            return Err(AsmError::Numerical {
+                strain: sim.strain(),
+                what: format!("preparation did not reach pressure {target} within strain {budget:.1}"),
+            });
+        }
+        sim.run(0.01)?;
+    }
+    // dense from here on: the cap only guards against transient floppy states
+    sim.set_ensemble(Ensemble::Pressure { target, max_compression_rate: RUN_COMPRESSION_CAP.max(rate) })
+}
+
+/// Turns `sim` (typically the end of a run at a nearby pressure) into a steady state at another
+/// pressure: the target set to `pressure`, compressed under shear at most at
+/// `max_compression_rate` until it is reached (or dilated), then `equilibration_strain` of
+/// shear. Far cheaper than [`prepare`] near jamming, where the compression from a random start
+/// is long. Ends with strain 0 and an empty log; on an error `sim` is the last state reached.
+pub fn prepare_from<const D: usize>(sim: &mut Simulation<D>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> Result<()>
+where
+    Dim<D>: BroadPhase,
+{
+    if !(pressure.is_finite() && pressure > 0.0) {
+        return Err(AsmError::invalid("pressure", pressure, "a finite number > 0"));
+    }
+    if !(max_compression_rate.is_finite() && max_compression_rate > 0.0) {
+        return Err(AsmError::invalid("max_compression_rate", max_compression_rate, "a finite number > 0"));
+    }
+    if !(equilibration_strain.is_finite() && equilibration_strain >= 0.0) {
+        return Err(AsmError::invalid("equilibration_strain", equilibration_strain, "a finite number >= 0"));
+    }
+    let observe = sim.observe();
+    sim.set_observe(Observe::NONE);
+    sim.set_ensemble(Ensemble::Pressure { target: pressure, max_compression_rate })?;
+    compress_to_pressure(sim, pressure, max_compression_rate, 20.0 + 10.0 / max_compression_rate)?;
+    sim.run(equilibration_strain)?;
+    sim.reset_log();
+    sim.set_observe(observe);
+    Ok(())
+}
+
 /// A steady state of N particles prepared from a seeded random start: a dense packing
 /// without overlaps below jamming (FIRE on soft overlaps; random sequential addition when
 /// the target packing fraction is dilute), compressed under shear at a bounded rate up to
@@ -332,22 +380,7 @@ where
             let ens = Ensemble::Pressure { target, max_compression_rate: p.max_compression_rate };
             let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
             sim.set_observe(Observe::NONE);
-            // compress at the capped rate until the pressure constraint takes over
-            let budget = 20.0 + 10.0 * (1.0 / phi0).ln() / p.max_compression_rate;
-            while sim.dilation_rate() <= -p.max_compression_rate {
-                if sim.strain() > budget {
-                    return Err(AsmError::Numerical {
-                        strain: sim.strain(),
-                        what: format!("preparation did not reach pressure {target} within strain {budget:.1}"),
-                    });
-                }
-                sim.run(0.01)?;
-            }
-            // dense from here on: the cap only guards against transient floppy states
-            sim.set_ensemble(Ensemble::Pressure {
-                target,
-                max_compression_rate: RUN_COMPRESSION_CAP.max(p.max_compression_rate),
-            })?;
+            compress_to_pressure(&mut sim, target, p.max_compression_rate, 20.0 + 10.0 * (1.0 / phi0).ln() / p.max_compression_rate)?;
             sim
         }
         Target::PackingFraction(phi) => {

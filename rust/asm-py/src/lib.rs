@@ -59,6 +59,7 @@ trait AnySim: Send + Sync {
     fn rattlers(&self) -> Vec<bool>;
     fn canonicalize(&mut self) -> asm_core::Result<()>;
     fn save(&self) -> SavedState;
+    fn prepare_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<()>;
 }
 
 impl<const D: usize> AnySim for Simulation<D>
@@ -154,6 +155,9 @@ where
     }
     fn save(&self) -> SavedState {
         Simulation::save(self)
+    }
+    fn prepare_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<()> {
+        asm_core::prepare_from(self, pressure, max_compression_rate, equilibration_strain)
     }
 }
 
@@ -339,6 +343,13 @@ impl PySimulation {
             d => Err(AsmError::invalid("dim", d, "2 or 3")),
         });
         Ok(PySimulation { inner: r.map_err(err)? })
+    }
+
+    /// This state brought to another pressure and equilibrated (asm_core::prepare_from),
+    /// releasing the GIL.
+    fn prepare_from(&mut self, py: Python<'_>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> PyResult<()> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.prepare_from(pressure, max_compression_rate, equilibration_strain)).map_err(|e| to_pyerr(py, e))
     }
 
     /// Advances by `strain`, releasing the GIL.
