@@ -205,6 +205,12 @@ class Simulation:
         )
         return self
 
+    def reset_log(self) -> Simulation:
+        """Restarts the strain count at 0 and empties the event log (event ids restart at 0),
+        as at the end of a preparation. Returns ``self``."""
+        self._sim.reset_log()
+        return self
+
     # ------------------------------------------------------------------ dynamics
 
     def run(self, strain: float) -> Simulation:

@@ -466,9 +466,20 @@ def _load_checkpoint(out: Path) -> tuple[Simulation, dict[str, Any]]:
 
 
 def _prepare(scene: Scene, out: Path) -> Simulation:
+    sim = _prepare_from(scene, out / scene.prepare.start_from) if scene.prepare.start_from is not None else _prepare_random(scene)
+    n = scene.prepare.equilibration_collisions
+    if n:
+        sim.set_observe(response_every=0, pre_state_every=0, fields_every=0)
+        c0 = sim.stats()["collisions"]
+        while sim.stats()["collisions"] - c0 < n:
+            sim.run(scene.run.chunk)
+            sim.take_events()
+        sim.reset_log()
+    return sim
+
+
+def _prepare_random(scene: Scene) -> Simulation:
     s, e = scene.system, scene.ensemble
-    if scene.prepare.start_from is not None:
-        return _prepare_from(scene, out / scene.prepare.start_from)
     return Simulation.prepare(
         dim=s.dim,
         n=s.n,
@@ -554,18 +565,25 @@ def run_scene(
         (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8")
     assert isinstance(scene, Scene)
 
+    # wall time spent on the run, summed over its resumes
+    t_start, wall0 = time.monotonic(), 0.0
+
+    def status(**kw: Any) -> None:
+        _status(out, wall_seconds=round(wall0 + time.monotonic() - t_start, 3), **kw)
+
     if resume and (out / "checkpoint.npz").is_file():
         sim, meta = _load_checkpoint(out)
         run = _Run(scene, out, sim, meta["parts"], meta)
         for table in run.tables.values():
             table.truncate()
         st = json.loads((out / "status.json").read_text())
+        wall0 = float(st.pop("wall_seconds", 0.0))
         if st.get("state") != "done":
-            _status(out, **{**st, "resumes": [*st.get("resumes", []), sim.strain]})
+            status(**{**st, "resumes": [*st.get("resumes", []), sim.strain]})
     else:
         for name in TABLES:
             shutil.rmtree(table_dir(out, name), ignore_errors=True)
-        _status(out, state="preparing", strain=0.0)
+        status(state="preparing", strain=0.0)
         if progress:
             sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n} ...\n")
         sim = _prepare(scene, out)
@@ -574,6 +592,7 @@ def run_scene(
         run.at_stop(0.0)
         run.checkpoint()
 
+    wall, last_checkpoint = scene.run.checkpoint_seconds, time.monotonic()
     bar = _Progress(scene.run.strain, progress, ev0=sim.n_events, strain0=sim.strain, collisions=scene.run.collisions, run=run)
     interrupted = False
 
@@ -587,31 +606,32 @@ def run_scene(
     hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT") if not resume else None
     hook_sig, hook_at = (hook.split(":") if hook else ("", "inf"))
     try:
-        _status(out, state="running", strain=sim.strain)
+        status(state="running", strain=sim.strain)
         for t in run.stops():
             try:
                 sim.run_to(t)
             except AsmError as e:
                 run.flush()
-                _status(out, state="failed", strain=sim.strain, error=f"{type(e).__name__}: {e}", stats=sim.stats())
+                status(state="failed", strain=sim.strain, error=f"{type(e).__name__}: {e}", stats=sim.stats())
                 raise
             run.at_stop(t)
             if t >= float(hook_at):
                 os.kill(os.getpid(), getattr(signal, f"SIG{hook_sig}"))
                 hook_at = "inf"
-            if run.checkpoint_due(t) or interrupted:
+            if run.checkpoint_due(t) or interrupted or (wall is not None and time.monotonic() - last_checkpoint >= wall):
                 run.checkpoint()
-                _status(out, state="running", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
+                last_checkpoint = time.monotonic()
+                status(state="running", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
             bar.update(sim)
             if interrupted:
                 bar.update(sim, final=True)
-                _status(out, state="interrupted", strain=sim.strain, stats=sim.stats())
+                status(state="interrupted", strain=sim.strain, stats=sim.stats())
                 if progress:
                     sys.stderr.write(f"interrupted at strain {sim.strain:.6g}; resume with --resume\n")
                 return out
         bar.update(sim, final=True)
         run.checkpoint()
-        _status(out, state="done", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
+        status(state="done", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
     finally:
         if old is not None:
             signal.signal(signal.SIGINT, old)

@@ -112,8 +112,14 @@ class Prepare:
     #: a random one, brought to this scene's pressure (``Simulation.prepare_from``): a ladder
     #: of pressures near jamming without a compression from random for each
     start_from: str | None = None
+    #: then sheared until at least this many more collisions, if set (a correlation time
+    #: near jamming is a number of collisions rather than a strain, which goes like 1/p)
+    equilibration_collisions: int | None = None
 
-    _checks = {"equilibration_strain": (_nonneg, "a finite number >= 0")}
+    _checks = {
+        "equilibration_strain": (_nonneg, "a finite number >= 0"),
+        "equilibration_collisions": (lambda v: v >= 0, "an integer >= 0"),
+    }
 
 
 @dataclass(frozen=True)
@@ -128,6 +134,9 @@ class RunSpec:
     chunk: float = 0.01
     #: checkpoint interval (a multiple of it is where ``--resume`` restarts)
     checkpoint_every: float = 0.1
+    #: also checkpoint at the first stop this many seconds of wall time after the last one
+    #: (a checkpoint changes nothing in the trajectory: resume stays bit for bit)
+    checkpoint_seconds: float | None = None
     #: rows buffered per table before a Parquet part is written
     flush_rows: int = 20000
 
@@ -137,6 +146,7 @@ class RunSpec:
         "checkpoint_every": (_positive, "a finite number > 0"),
         "flush_rows": (lambda v: v >= 1, "an integer >= 1"),
         "collisions": (lambda v: v >= 1, "an integer >= 1"),
+        "checkpoint_seconds": (_positive, "a finite number > 0"),
     }
 
 

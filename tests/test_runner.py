@@ -260,3 +260,20 @@ def test_run_ends_at_a_number_of_collisions(tmp_path):
     # resuming a finished run leaves it as it is
     asm_rs.run_scene(None, out, resume=True)
     assert len(pl.read_parquet(out / "collisions")) == n
+
+
+def test_wall_clock_checkpoints_change_nothing_in_the_trajectory(full_run, tmp_path):
+    out = asm_rs.run_scene(SCENE.with_changes(run={"checkpoint_seconds": 1e-9}), tmp_path / "w")
+    assert_tables_identical(read_all(full_run), read_all(out))
+    # a checkpoint (and a flush) at every stop instead of every 0.05 strain
+    assert len(list((out / "collisions").glob("*.parquet"))) > 2 * len(list((full_run / "collisions").glob("*.parquet")))
+
+
+def test_equilibration_by_collisions(tmp_path):
+    scene = SCENE.with_changes(prepare={"equilibration_strain": 0.0, "equilibration_collisions": 40},
+                               run={"strain": 0.02})
+    out = asm_rs.run_scene(scene, tmp_path / "e")
+    st = json.loads((out / "status.json").read_text())["stats"]
+    c = pl.read_parquet(out / "collisions")
+    assert c["strain"].min() >= 0.0 and c["id"].min() == 0  # the log restarted after it
+    assert st["collisions"] >= len(c) + 40

@@ -60,6 +60,7 @@ trait AnySim: Send + Sync {
     fn canonicalize(&mut self) -> asm_core::Result<()>;
     fn save(&self) -> SavedState;
     fn prepare_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<()>;
+    fn reset_log(&mut self);
 }
 
 impl<const D: usize> AnySim for Simulation<D>
@@ -158,6 +159,9 @@ where
     }
     fn prepare_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<()> {
         asm_core::prepare_from(self, pressure, max_compression_rate, equilibration_strain)
+    }
+    fn reset_log(&mut self) {
+        Simulation::reset_log(self)
     }
 }
 
@@ -350,6 +354,11 @@ impl PySimulation {
     fn prepare_from(&mut self, py: Python<'_>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> PyResult<()> {
         let inner = &mut self.inner;
         py.detach(|| inner.prepare_from(pressure, max_compression_rate, equilibration_strain)).map_err(|e| to_pyerr(py, e))
+    }
+
+    /// Restarts the strain count and the event log.
+    fn reset_log(&mut self) {
+        self.inner.reset_log()
     }
 
     /// Advances by `strain`, releasing the GIL.
