@@ -153,15 +153,19 @@ class _Progress:
                 gained = n - self.c0
                 eta = wall * (self.collisions - n) / gained if gained > 0 else float("inf")
         z = 2 * len(sim.forces) / sim.n
-        bar = "#" * int(28 * done)
-        eta_s = "--" if not math.isfinite(eta) else f"{int(eta) // 60}m{int(eta) % 60:02d}s"
-        sys.stderr.write(
-            f"\r[{bar:<28}] strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | "
-            f"p {sim.pressure:.4g} | z {z:.3f} | eta {eta_s} "
-        )
-        if final:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        _progress_line(done, f"strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | p {sim.pressure:.4g} | z {z:.3f} | eta {_mmss(eta)}", final)
+
+
+def _mmss(seconds: float) -> str:
+    return "--" if not math.isfinite(seconds) else f"{int(seconds) // 60}m{int(seconds) % 60:02d}s"
+
+
+def _progress_line(done: float, text: str, final: bool) -> None:
+    """One progress bar on stderr, redrawn in place."""
+    sys.stderr.write(f"\r[{'#' * int(28 * done):<28}] {text} ")
+    if final:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
 
 
 def _status(out: Path, **kw: Any) -> None:

@@ -41,7 +41,6 @@ import math
 import multiprocessing
 import os
 import shutil
-import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -51,7 +50,7 @@ from typing import Any
 import pyarrow as pa
 
 from .errors import InputError
-from .runner import _status, _write_atomic, info, run_scene
+from .runner import _mmss, _progress_line, _status, _write_atomic, info, run_scene
 from .scene import Scene, _toml_value, tomllib
 
 __all__ = ["Sweep", "sweep", "scan", "ALIASES"]
@@ -479,12 +478,11 @@ def _backend(client: Any, processes: int | None, n_runs: int) -> _Local | _Dask:
 
 
 class _Progress:
-    """One line on stderr across runs: runs finished and failed, and strain done of the total
-    (read from each run's status.json, which runs update at their checkpoints)."""
+    """One line on stderr across runs: runs finished and failed, and the part of the sweep done
+    (from each run's status.json, which runs update at their checkpoints)."""
 
     def __init__(self, out: Path, runs: list[Run], enabled: bool) -> None:
         self.out, self.runs, self.enabled = out, runs, enabled
-        self.total = sum(r.scene.run.strain for r in runs)
         self.t0 = time.perf_counter()
         self.last = 0.0
 
@@ -495,19 +493,16 @@ class _Progress:
         self.last = now
         done = sum(1 for r in results.values() if r.get("state") == "done")
         failed = sum(1 for r in results.values() if r.get("state") == "failed")
-        strain = 0.0
+        # each run's part done: of its strain, or of its collisions if it asks for a number
+        parts = 0.0
         for r in self.runs:
             st = results.get(r.path) or _read_json(self.out / "runs" / r.path / "status.json")
-            strain += min(float(st.get("strain", 0.0)), r.scene.run.strain)
-        frac = strain / self.total if self.total > 0 else 1.0
+            part = 1.0 if st.get("state") in ("done", "failed") else min(float(st.get("strain", 0.0)) / r.scene.run.strain, 1.0)
+            if r.scene.run.collisions and st.get("state") not in ("done", "failed"):
+                part = max(part, min(float(st.get("collisions", 0)) / r.scene.run.collisions, 1.0))
+            parts += part
+        frac = parts / len(self.runs)
         wall = now - self.t0
         eta = wall * (1 - frac) / frac if frac > 0 else math.inf
-        eta_s = "--" if not math.isfinite(eta) else f"{int(eta) // 60}m{int(eta) % 60:02d}s"
-        bar = "#" * int(28 * frac)
-        sys.stderr.write(
-            f"\r[{bar:<28}] runs {done}/{len(self.runs)} done, {failed} failed | strain {strain:.4g}/{self.total:g} | "
-            f"{int(wall) // 60}m{int(wall) % 60:02d}s, eta {eta_s} "
-        )
-        if final:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        text = f"runs {done}/{len(self.runs)} done, {failed} failed | {100 * frac:.0f} % | {_mmss(wall)}, eta {_mmss(eta)}"
+        _progress_line(frac, text, final)
