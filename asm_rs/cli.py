@@ -5,6 +5,8 @@
     asm-rs info DIR                     summary of a run folder
     asm-rs sweep SWEEP.toml --out DIR   every run of a sweep (again: skips finished runs,
                                         resumes unfinished ones); --scheduler ADDRESS for Dask
+    asm-rs reproduce SWEEP.toml --out DIR   the sweep, then the seed's figures and exponent
+    asm-rs reproduce --quick --out DIR      table (DIR/analysis, DIR/figures); --quick: 2D
 """
 
 from __future__ import annotations
@@ -44,6 +46,20 @@ def _sweep(a: argparse.Namespace) -> int:
             n = "" if r["collisions"] is None else f"{r['collisions']:>9} collisions"
             print(f"{where:<32} {r['state']:<8} strain {r['strain']:<10.6g} {n}{tail}")
     return 0 if all(r["state"] == "done" for r in rows) else 1
+
+
+def _reproduce(a: argparse.Namespace) -> int:
+    from .analysis import to_markdown
+    from .reproduce import reproduce
+
+    if (a.sweep is None) != a.quick:
+        sys.stderr.write("asm-rs reproduce: give SWEEP.toml or --quick\n")
+        return 2
+    res = reproduce(a.sweep, a.out, quick=a.quick, client=a.scheduler, processes=a.processes, progress=not a.quiet)
+    if not a.quiet:
+        print(to_markdown(res["exponents"]))
+        print(f"\ntables in {a.out}/analysis, figures in {a.out}/figures")
+    return 0
 
 
 def _info_exit(out: object, strict: bool = False) -> int:
@@ -96,6 +112,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     w.add_argument("--processes", type=int, help="local worker processes (default: one per core)")
     w.add_argument("-q", "--quiet", action="store_true", help="no progress, no summary")
     w.set_defaults(func=_sweep)
+    rp = sub.add_parser("reproduce", help="a sweep, then the seed's figures and exponent table")
+    rp.add_argument("sweep", nargs="?", help="sweep TOML file varying p (e.g. examples/sweeps/seed_3d.toml)")
+    rp.add_argument("--quick", action="store_true", help="the built-in 2D sweep (N = 128) instead")
+    rp.add_argument("--out", required=True, help="sweep folder (new, or the same sweep's to resume)")
+    rp.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (default: local processes)")
+    rp.add_argument("--processes", type=int, help="local worker processes (default: one per core)")
+    rp.add_argument("-q", "--quiet", action="store_true", help="no progress, no table")
+    rp.set_defaults(func=_reproduce)
     a = ap.parse_args(argv)
     _quiet = bool(getattr(a, "quiet", False))
     try:

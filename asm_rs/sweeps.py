@@ -161,8 +161,8 @@ class Sweep:
             raise InputError(f"invalid sweep set = {changes!r}: allowed is a table of field = value")
         if changes:
             d = template.to_dict()
-            for key, value in changes.items():
-                _assign(d, ALIASES.get(key, key), value, f"set.{key}")
+            for name, value in changes.items():
+                _assign(d, ALIASES.get(str(name), str(name)), value, f"set.{name}")
             try:
                 template = Scene.from_dict(d)
             except InputError as e:
@@ -199,12 +199,12 @@ class Sweep:
         last: dict[tuple[Any, ...], Run] = {}
         chained = []
         for r in out:  # for fixed other parameters, the pressures come in their given order
-            key = tuple(v for i, (_, v) in enumerate(r.partition) if i != j)
-            prev = last.get(key)
+            others = tuple(v for i, (_, v) in enumerate(r.partition) if i != j)
+            prev = last.get(others)
             if prev is not None:
                 rel = "/".join([".."] * len(Path(r.path).parts) + [prev.path])
                 r = Run(r.partition, r.scene.with_changes(prepare={"start_from": rel}), prev.path)
-            last[key] = r
+            last[others] = r
             chained.append(r)
         return chained
 

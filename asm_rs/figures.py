@@ -1,0 +1,154 @@
+"""The seed's figures from the tables of a sweep (PNG, with matplotlib: ``pip install asm-rs[plot]``).
+
+Each function takes polars DataFrames (or the per-pressure table of
+:func:`asm_rs.reproduce.per_pressure`) and a path, and writes one figure.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+
+def _plt() -> Any:
+    try:
+        import matplotlib
+    except ImportError:
+        from .errors import InputError
+
+        raise InputError("invalid figures: matplotlib is not installed; allowed with `pip install asm-rs[plot]`") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _min_image(d: np.ndarray, L: float, offset: float) -> np.ndarray:
+    """Lees–Edwards minimum image of separations d (M, 2) (the engine's convention)."""
+    d = d.copy()
+    ny = np.round(d[:, 1] / L)
+    d[:, 1] -= ny * L
+    d[:, 0] -= ny * offset
+    d[:, 0] -= np.round(d[:, 0] / L) * L
+    return d
+
+
+def collision_snapshot(forces: pl.DataFrame, velocities: pl.DataFrame, path: str | Path, *, event: int | None = None) -> int:
+    """Fig. 1: the 2D state at one collision. Left, the contact network just before it, line
+    widths ∝ f, the new contact in blue. Right, the response Δf = −N_a⁻¹ e_α v_coll (red
+    where forces grow, black where they drop, widths ∝ |Δf|) and the velocity jump ΔV =
+    Sᵀ Δf as arrows. ``forces``/``velocities``: the ``response_forces`` and
+    ``response_velocities`` tables (one event is drawn: ``event``, or the first).
+    Returns the event id drawn."""
+    plt = _plt()
+    if event is None:
+        event = int(forces["id"].min())  # type: ignore[arg-type]
+    f = forces.filter(pl.col("id") == event)
+    v = velocities.filter(pl.col("id") == event).sort("particle")
+    if len(f) == 0 or len(v) == 0:
+        from .errors import InputError
+
+        raise InputError(f"invalid event = {event!r}: allowed is an id of the response tables")
+    if "z" in v.columns:
+        from .errors import InputError
+
+        raise InputError("invalid velocities: a 3D state; allowed is a 2D run's response_velocities")
+    R = v.select("x", "y").to_numpy()
+    a = v["radius"].to_numpy()
+    L, off = float(v["box_length"][0]), float(v["lees_edwards_offset"][0])
+    i, k = f["i"].to_numpy(), f["k"].to_numpy()
+    d = _min_image(R[k] - R[i], L, off)
+    force, df = f["force"].to_numpy(), f["delta_f"].to_numpy()
+    new = force == 0.0  # the colliding pair carries no force before the collision
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6.2))
+    for ax in axes:
+        for x, y, r in zip(R[:, 0], R[:, 1], a):
+            ax.add_patch(plt.Circle((x, y), r, fill=False, lw=0.3, color="0.6"))
+        ax.set_xlim(0, L)
+        ax.set_ylim(0, L)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    segs = np.stack([R[i], R[i] + d], axis=1)
+    fmax = max(float(np.abs(force).max()), 1e-300)
+    dmax = max(float(np.abs(df).max()), 1e-300)
+    ax = axes[0]
+    for s, w in zip(segs[~new], force[~new]):
+        ax.plot(s[:, 0], s[:, 1], color="k", lw=0.2 + 4.0 * w / fmax, solid_capstyle="round")
+    for s in segs[new]:
+        ax.plot(s[:, 0], s[:, 1], color="tab:blue", lw=3.0)
+    ax.set_title(f"contact forces before the collision (event {event}; width ∝ f)")
+    ax = axes[1]
+    for s, w in zip(segs, df):
+        ax.plot(s[:, 0], s[:, 1], color="tab:red" if w > 0 else "k", lw=0.2 + 4.0 * abs(w) / dmax, solid_capstyle="round")
+    dv = v.select("dv_x", "dv_y").to_numpy()
+    # arrows scaled so that the 90th percentile of |ΔV| is 4 % of the box
+    ref = float(np.percentile(np.hypot(dv[:, 0], dv[:, 1]), 90))
+    ax.quiver(R[:, 0], R[:, 1], dv[:, 0], dv[:, 1], color="tab:green", angles="xy", scale_units="xy",
+              scale=ref / (0.04 * L) if ref > 0 else 1.0, width=0.002)
+    ax.set_title("Δf (red > 0, black < 0, width ∝ |Δf|) and ΔV (arrows)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return event
+
+
+def loglog(table: pl.DataFrame, panels: Sequence[tuple[str, str, str]], path: str | Path, *, fits: pl.DataFrame | None = None, ncols: int = 2) -> None:
+    """Log–log panels of per-pressure means with error bars: each panel is (x, y, title); a
+    column ``<name>_sem`` is drawn as the error bar where present. With ``fits`` (columns
+    x, y, exponent, prefactor, predicted), the fitted power law and the seed's slope through
+    the data's centre are drawn too."""
+    plt = _plt()
+    n = len(panels)
+    nrows = (n + ncols - 1) // ncols
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 4.2 * nrows), squeeze=False)
+    for ax, (x, y, title) in zip(axes.flat, panels):
+        t = table.drop_nulls([x, y]).filter((pl.col(x) > 0) & (pl.col(y) > 0))
+        xs, ys = t[x].to_numpy(), t[y].to_numpy()
+        yerr = t[f"{y}_sem"].to_numpy() if f"{y}_sem" in t.columns else None
+        xerr = t[f"{x}_sem"].to_numpy() if f"{x}_sem" in t.columns else None
+        ax.errorbar(xs, ys, yerr=yerr, xerr=xerr, fmt="o", ms=5, capsize=2, color="k")
+        if fits is not None and len(xs) > 1:
+            row = fits.filter((pl.col("x") == x) & (pl.col("y") == y))
+            if len(row):
+                grid = np.geomspace(xs.min(), xs.max(), 50)
+                b, A, pred = float(row["exponent"][0]), float(row["prefactor"][0]), row["predicted"][0]
+                ax.plot(grid, A * grid**b, color="tab:blue", label=f"fit: slope {b:.2f}")
+                if pred is not None and np.isfinite(pred):
+                    gx, gy = np.exp(np.mean(np.log(xs))), np.exp(np.mean(np.log(ys)))
+                    ax.plot(grid, gy * (grid / gx) ** float(pred), "--", color="tab:red", label=f"seed: slope {float(pred):.2f}")
+                ax.legend(fontsize=8)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(x)
+        ax.set_ylabel(y)
+        ax.set_title(title, fontsize=10)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def curves(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *, xlabel: str, ylabel: str, title: str, logx: bool = True, logy: bool = True) -> None:
+    """One curve per group (e.g. P(f/p) or D(ω) per pressure): label -> (x, y)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for label, (x, y) in groups.items():
+        m = np.isfinite(x) & np.isfinite(y) & ((y > 0) if logy else True) & ((x > 0) if logx else True)
+        ax.plot(x[m], y[m], "o-", ms=3, lw=1, label=label)
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

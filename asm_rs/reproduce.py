@@ -1,0 +1,262 @@
+"""The seed's figures and exponent table from fresh simulations, in one command.
+
+    asm-rs reproduce examples/sweeps/seed_3d.toml --out runs/seed_3d   # the seed's 3D data
+    asm-rs reproduce --quick --out runs/quick                          # 2D, N = 128, a minute
+
+It runs (or resumes) the sweep, then :func:`analyse` writes::
+
+    DIR/analysis/per_pressure.{csv,md,parquet}   means per pressure with standard errors
+    DIR/analysis/exponents.{csv,md}              each fitted exponent with its interval,
+                                                 beside the seed's prediction
+    DIR/figures/*.png                            Figs. 1-3 and the rest (matplotlib)
+
+Fits are of per-pressure means, with 95 % intervals from a bootstrap over independent
+units within each pressure: strain blocks of each run (10 per run), and runs of different
+seeds. Singular collisions (no linear response) drop out of the response observables.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import analysis as an
+from .errors import InputError
+from .sweeps import Sweep, scan, sweep
+
+__all__ = ["QUICK", "analyse", "reproduce"]
+
+#: The quick mode: a 2D ladder of the seed's pressures, N = 128 (about a minute here).
+QUICK: dict[str, Any] = {
+    "ladder": "p",
+    "template": {
+        "system": {"dim": 2, "n": 128, "sizes": "bidisperse", "size_ratio": 1.4, "seed": 1},
+        "ensemble": {"kind": "pressure", "pressure": 10.0, "max_compression_rate": 1.0},
+        "prepare": {"equilibration_strain": 0.0, "equilibration_collisions": 1000},
+        "run": {"strain": 10.0, "collisions": 2000, "chunk": 0.0005, "checkpoint_every": 0.05},
+        "observables": {
+            "collisions": {"every": 1, "response": True, "pre_state": True},
+            "openings": {},
+            "timeseries": {"interval": 0.0005},
+            "snapshots": {"interval": 0.002},
+            "response_fields": {"every": 500},
+            "velocity_correlation": {"origin_every": 0.01, "window": 0.1, "interval": 0.0005},
+        },
+    },
+    "vary": {"seed": [1], "p": [10.0, 30.0, 100.0, 300.0, 1000.0]},
+}
+
+N_BLOCKS = 10
+
+
+def reproduce(
+    sweep_spec: Sweep | str | Path | None,
+    out: str | Path,
+    *,
+    quick: bool = False,
+    client: Any = None,
+    processes: int | None = None,
+    progress: bool = False,
+) -> dict[str, pa.Table]:
+    """Runs (or resumes) ``sweep_spec`` (a :class:`Sweep` or a sweep file; :data:`QUICK`
+    with ``quick=True``) into ``out``, then :func:`analyse` it. Returns its tables."""
+    if quick == (sweep_spec is not None):
+        raise InputError("invalid reproduce: give exactly one of a sweep file and quick=True")
+    sw = Sweep.from_dict(QUICK) if quick else sweep_spec if isinstance(sweep_spec, Sweep) else Sweep.load(sweep_spec)  # type: ignore[arg-type]
+    if "p" not in dict(sw.vary):
+        raise InputError("invalid sweep: allowed is a sweep that varies p (the exponents are fits across pressures)")
+    summary = sweep(sw, out=out, client=client, processes=processes, progress=progress)
+    failed = [r for r in summary.to_pylist() if r["state"] != "done"]
+    if failed:
+        raise InputError(f"invalid sweep: {len(failed)} run(s) did not finish ({failed[0]['error']}); run the same command again to resume")
+    return analyse(out)
+
+
+def _blocks(df: pl.DataFrame, keys: list[str]) -> pl.DataFrame:
+    """Adds ``block``: N_BLOCKS strain windows of each run (runs are the groups of ``keys``)."""
+    parts = []
+    for _, part in df.group_by(keys, maintain_order=True):
+        parts.append(part.with_columns(block=pl.Series(an.strain_blocks(part["strain"].to_numpy(), N_BLOCKS))))
+    return pl.concat(parts)
+
+
+def analyse(out: str | Path) -> dict[str, pa.Table]:
+    """The per-pressure means, the exponent table and the figures of the sweep in ``out``."""
+    out = Path(out)
+    coll = scan(out, "collisions").collect()
+    if "p" not in coll.columns:
+        raise InputError(f"invalid out = {str(out)!r}: allowed is the folder of a sweep that varies p")
+    run_keys = ["p", *[k for k in coll.columns if k in ("seed", "n", "dim")]]
+    units = [k for k in run_keys if k != "p"] + ["block"]
+    coll = _blocks(coll.sort([*run_keys, "strain"]), run_keys).with_columns(
+        v=-pl.col("v_coll"),
+        f_coll_over_p=pl.col("f_coll") / pl.col("pressure"),
+        f_open_mean=pl.col("f_open").list.mean(),
+    )
+    # Fig. 3c: <f_coll> against <Ω_v><|v_coll|> (per row Ω_v·<|v|>, so that the mean is the product)
+    coll = coll.with_columns(omega_v_times_v=pl.col("omega_v") * pl.col("v").mean().over(run_keys))
+    ts = _blocks(scan(out, "timeseries").collect().sort([*run_keys, "strain"]), run_keys)
+
+    def fit(data: pl.DataFrame, x: str, y: str) -> an.FitVs:
+        return an.fit_vs(data, x, y, by="p", blocks=units)
+
+    fits: dict[str, an.FitVs] = {
+        "delta_z ~ p": fit(ts, "pressure", "delta_z"),
+        "omega_c ~ delta_z": fit(coll, "delta_z", "omega_c"),
+        "omega_v ~ delta_z": fit(coll, "delta_z", "omega_v"),
+        "omega_c ~ p": fit(coll, "pressure", "omega_c"),
+        "omega_v ~ p": fit(coll, "pressure", "omega_v"),
+        "f_coll ~ p": fit(coll, "pressure", "f_coll"),
+        "f_coll/p ~ omega_c": fit(coll, "omega_c", "f_coll_over_p"),
+        "f_coll ~ omega_v*v_coll": fit(coll, "omega_v_times_v", "f_coll"),
+        "v_coll ~ rms_vna": fit(coll, "rms_vna", "v"),  # |v_coll|
+        "rms_vna ~ p": fit(coll, "pressure", "rms_vna"),
+        "f_open ~ f_coll": fit(coll.filter(pl.col("n_opened") > 0), "f_coll", "f_open_mean"),
+    }
+    other: dict[str, pa.Table] = {}
+    vc_dir = out / "velocity_correlation"
+    decor: pl.DataFrame | None = None
+    if vc_dir.is_dir():
+        d0 = pl.from_arrow(an.decorrelation_strain(scan(out, "velocity_correlation").collect(), by=run_keys))
+        assert isinstance(d0, pl.DataFrame)
+        decor = d0
+        d = d0.filter(pl.col("decorrelation_strain").is_finite() & (pl.col("decorrelation_strain") > 0))
+        if d.height >= 2:
+            other["decorrelation_strain ~ p"] = an.power_law_fit(d["p"].to_numpy(), d["decorrelation_strain"].to_numpy())
+    snaps = _last_snapshots(out, run_keys)
+    top = max(snaps) if snaps else None
+    spectra: dict[float, np.ndarray] = {}
+    forces: dict[float, np.ndarray] = {}
+    for p, (s, c) in sorted(snaps.items()):
+        # the rattler-free network of the run's last snapshot
+        pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
+        pairs = c.select("i", "k").to_numpy()
+        rat = an.rattlers(len(pos), pairs, pos.shape[1])
+        keep = ~(rat[pairs[:, 0]] | rat[pairs[:, 1]])
+        L, off = float(s["box_length"][0]), float(s["lees_edwards_offset"][0])
+        if keep.sum() >= 10:  # a network to speak of (at low p in 2D all can be rattlers)
+            forces[p] = c["force"].to_numpy()[keep] / p
+            spectra[p] = an.spectrum(pos, L, off, pairs[keep], k=None if keep.sum() <= 3000 else 600)
+        if p == top:
+            other["theta"] = an.small_force_exponent(np.concatenate([forces[p]]))
+            gaps = an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05)
+            other["gap"] = an.small_gap_exponent(np.asarray(gaps.column("gap")), h_max=0.01)
+    table = an.exponent_table({**fits, **other})
+    per_p = _per_pressure(fits, ts, coll, decor, spectra)
+    adir, fdir = out / "analysis", out / "figures"
+    adir.mkdir(exist_ok=True)
+    fdir.mkdir(exist_ok=True)
+    pq.write_table(per_p, adir / "per_pressure.parquet")
+    for name, t in (("per_pressure", per_p), ("exponents", table)):
+        _write_csv(t, adir / f"{name}.csv")
+        (adir / f"{name}.md").write_text(an.to_markdown(t) + "\n", encoding="utf-8")
+    _figures(out, fdir, fits, per_p, forces, spectra)
+    return {"per_pressure": per_p, "exponents": table, "fits": pa.concat_tables([f.fit.append_column("quantity", pa.array([k])) for k, f in fits.items()])}
+
+
+def _last_snapshots(out: Path, run_keys: list[str]) -> dict[float, tuple[pl.DataFrame, pl.DataFrame]]:
+    """The last snapshot (particles, contacts) of the first run at each pressure."""
+    if not (out / "snapshots").is_dir():
+        return {}
+    s = scan(out, "snapshots").collect()
+    c = scan(out, "snapshot_contacts").collect()
+    res = {}
+    for (p,), part in s.group_by(["p"], maintain_order=True):
+        first = part.sort(run_keys).head(1)
+        sel = [pl.col(k) == first[k][0] for k in run_keys]
+        sp = part.filter(*sel)
+        t = float(sp["strain"].max())  # type: ignore[arg-type]
+        sp = sp.filter(pl.col("strain") == t).sort("particle")
+        cp = c.filter(*sel, pl.col("strain") == t)
+        res[float(p)] = (sp, cp)  # type: ignore[arg-type]
+    return res
+
+
+def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataFrame, decor: pl.DataFrame | None, spectra: Mapping[float, np.ndarray]) -> pa.Table:
+    base = pl.from_arrow(fits["delta_z ~ p"].means)
+    assert isinstance(base, pl.DataFrame)
+    out = base.select("p", pl.col("y_mean").alias("delta_z"), pl.col("y_sem").alias("delta_z_sem"))
+    for col in ("phi", "mu", "z"):
+        out = out.join(ts.group_by("p").agg(pl.col(col).mean(), (pl.col(col).std() / pl.len().sqrt()).alias(f"{col}_sem")), on="p")
+    for name, key in (("omega_c", "omega_c ~ p"), ("omega_v", "omega_v ~ p"), ("f_coll", "f_coll ~ p"), ("rms_vna", "rms_vna ~ p")):
+        m = pl.from_arrow(fits[key].means)
+        assert isinstance(m, pl.DataFrame)
+        out = out.join(m.select("p", pl.col("y_mean").alias(name), pl.col("y_sem").alias(f"{name}_sem")), on="p")
+    for name, key, col in (("v_coll", "v_coll ~ rms_vna", "y"), ("f_open", "f_open ~ f_coll", "y"), ("f_coll_over_p", "f_coll/p ~ omega_c", "y")):
+        m = pl.from_arrow(fits[key].means)
+        assert isinstance(m, pl.DataFrame)
+        out = out.join(m.select("p", pl.col(f"{col}_mean").alias(name), pl.col(f"{col}_sem").alias(f"{name}_sem")), on="p")
+    m = pl.from_arrow(fits["f_coll ~ omega_v*v_coll"].means)
+    assert isinstance(m, pl.DataFrame)
+    out = out.join(m.select("p", pl.col("x_mean").alias("omega_v_times_v")), on="p")
+    counts = coll.group_by("p").agg(collisions=pl.len(), singular_fraction=pl.col("singular").mean(), opened_per_collision=pl.col("n_opened").mean())
+    out = out.join(counts, on="p")
+    if decor is not None:
+        out = out.join(decor.group_by("p").agg(pl.col("decorrelation_strain").mean()), on="p", how="left")
+    if spectra:
+        w = pl.DataFrame({"p": list(spectra), "omega_star": [_omega_star(v) for v in spectra.values()]})
+        out = out.join(w, on="p", how="left")
+    return out.sort("p").to_arrow()
+
+
+def _omega_star(lam: np.ndarray) -> float | None:
+    try:
+        return an.onset_frequency(lam, plateau=(0.5, 1.5))
+    except InputError:
+        return None
+
+
+def _write_csv(t: pa.Table, path: Path) -> None:
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(t.column_names)
+        w.writerows(zip(*(t.column(c).to_pylist() for c in t.column_names)))
+
+
+def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Table, forces: Mapping[float, np.ndarray], spectra: Mapping[float, np.ndarray]) -> None:
+    from . import figures
+
+    # each fit's line, under the names of its key "y ~ x"
+    rows = []
+    for key, f in fits.items():
+        y, x = key.split(" ~ ")
+        rows.append({"x": x, "y": y, "exponent": float(f.fit["exponent"][0].as_py()), "prefactor": float(f.fit["prefactor"][0].as_py()),
+                     "predicted": an.SEED_PREDICTIONS[key].exponent})
+    fit_rows = pl.DataFrame(rows)
+    t = pl.from_arrow(per_p)
+    assert isinstance(t, pl.DataFrame)
+    t = t.with_columns(
+        pl.col("f_coll_over_p").alias("f_coll/p"), pl.col("f_coll_over_p_sem").alias("f_coll/p_sem"),
+        pl.col("omega_v_times_v").alias("omega_v*v_coll"),
+    )
+    figures.loglog(t, [("f_coll", "f_open", "Fig. 2a: f_open vs f_coll"), ("rms_vna", "v_coll", "Fig. 2b: |v_coll| vs V_na")],
+                   fdir / "fig2.png", fits=fit_rows)
+    figures.loglog(t, [("delta_z", "omega_c", "Fig. 3a: Ω_c vs δz"), ("delta_z", "omega_v", "Fig. 3b: Ω_v vs δz"),
+                       ("omega_v*v_coll", "f_coll", "Fig. 3c: f_coll vs Ω_v·v_coll"), ("omega_c", "f_coll/p", "Fig. 3d: f_coll/p vs Ω_c")],
+                   fdir / "fig3.png", fits=fit_rows)
+    figures.loglog(t, [("p", "delta_z", "δz vs p"), ("p", "mu", "μ vs p"), ("p", "phi", "φ vs p"), ("p", "f_coll", "f_coll vs p")],
+                   fdir / "vs_pressure.png", fits=fit_rows)
+    if forces:
+        curves = {}
+        for p, fp in forces.items():
+            h = an.force_distribution(fp, 1.0, bins=40)
+            curves[f"p = {p:g}"] = (h["center"].to_numpy(), h["density"].to_numpy())
+        figures.curves(curves, fdir / "force_distribution.png", xlabel="f / p", ylabel="P(f / p)", title="force distribution (rattler-free, last snapshot)")
+    if spectra:
+        curves = {}
+        for p, lam in spectra.items():
+            d = an.density_of_states(lam, bins=30)
+            curves[f"p = {p:g}"] = (d["center"].to_numpy(), d["density"].to_numpy())
+        figures.curves(curves, fdir / "density_of_states.png", xlabel="ω", ylabel="D(ω)", title="spectrum of N (rattler-free, last snapshot)")
+    if (out / "response_forces").is_dir() and "z" not in scan(out, "response_velocities").collect_schema().names():
+        rf = scan(out, "response_forces").collect()
+        rv = scan(out, "response_velocities").collect()
+        p_mid = sorted(rf["p"].unique().to_list())[len(rf["p"].unique()) // 2]
+        figures.collision_snapshot(rf.filter(pl.col("p") == p_mid), rv.filter(pl.col("p") == p_mid), fdir / "fig1.png")

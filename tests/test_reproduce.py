@@ -1,0 +1,63 @@
+"""The reproduction command in its quick mode (2D, N = 128, the seed's pressures): the sweep,
+the per-pressure table, the exponent table beside the seed's predictions, the figures."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import polars as pl
+import pytest
+
+import asm_rs
+from asm_rs import analysis as an
+from asm_rs.reproduce import reproduce
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce") / "q"
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "reproduce", "--quick", "--out", str(out)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_quick_reproduction_writes_tables_and_figures(quick):
+    out, r = quick
+    ex = pl.read_csv(out / "analysis" / "exponents.csv")
+    assert ex["quantity"].to_list() == list(an.SEED_PREDICTIONS)
+    assert np.allclose(ex["predicted"].to_numpy(), [p.exponent for p in an.SEED_PREDICTIONS.values()])
+    assert ex["measured"].is_finite().all()
+    assert ((ex["low"] <= ex["measured"]) & (ex["measured"] <= ex["high"])).all()
+    assert "| delta_z ~ p |" in (out / "analysis" / "exponents.md").read_text() and "| delta_z ~ p |" in r.stdout
+    per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
+    assert per_p["p"].to_list() == [10.0, 30.0, 100.0, 300.0, 1000.0]
+    assert (per_p["collisions"] >= 2000).all()
+    # the collision observables come from the logged collisions of each run
+    c = asm_rs.scan(out, "collisions").filter(pl.col("p") == 100.0).collect()
+    row = per_p.filter(pl.col("p") == 100.0)
+    assert row["f_coll"][0] == pytest.approx(c["f_coll"].drop_nulls().mean(), rel=1e-12)
+    assert row["omega_c"][0] == pytest.approx(c["omega_c"].drop_nulls().mean(), rel=1e-12)
+    # physics that holds at this size: |v_coll| ∝ V_na (Fig. 2b), φ rises toward jamming over
+    # the ladder (between neighbouring pressures N = 128 can dilate: its φ_J fluctuates by
+    # more than that), μ is near its frictionless value (≈ 0.1 at jamming, larger below), and
+    # about one contact opens per collision in the steady state
+    slope = ex.filter(pl.col("quantity") == "v_coll ~ rms_vna")["measured"][0]
+    assert 0.8 < slope < 1.25
+    assert per_p["phi"][-1] > per_p["phi"][0] + 0.01 and per_p["phi"].max() < 0.86
+    assert ((per_p["mu"] > 0.05) & (per_p["mu"] < 0.35)).all()
+    assert ((per_p["opened_per_collision"] > 0.8) & (per_p["opened_per_collision"] < 1.05)).all()
+    for name in ("fig1", "fig2", "fig3", "vs_pressure", "force_distribution", "density_of_states"):
+        png = (out / "figures" / f"{name}.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000, name
+
+
+def test_reproduce_again_resumes_and_reanalyses(quick):
+    out, _ = quick
+    before = json.loads((out / "status.json").read_text())
+    res = reproduce(None, out, quick=True)
+    assert json.loads((out / "status.json").read_text())[0]["state"] == before[0]["state"] == "done"
+    assert res["exponents"].num_rows == len(an.SEED_PREDICTIONS)
+    with pytest.raises(asm_rs.InputError, match="exactly one"):
+        reproduce(None, out)
