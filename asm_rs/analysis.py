@@ -32,7 +32,7 @@ from .errors import InputError
 __all__ = [
     "THETA", "SEED_PREDICTIONS", "Prediction", "FitVs", "Coordination",
     "log_binned", "power_law_fit", "strain_blocks", "fit_vs",
-    "rattlers", "delta_z", "pair_gaps", "constraint_matrix",
+    "rattlers", "delta_z", "pair_gaps", "correlation_volume_minima", "constraint_matrix",
     "spectrum", "density_of_states", "onset_frequency",
     "force_distribution", "small_force_exponent", "gap_distribution", "small_gap_exponent",
     "decorrelation", "decorrelation_strain", "stationarity", "exponent_table", "to_markdown",
@@ -546,6 +546,54 @@ def pair_gaps(
     gap = np.linalg.norm(_min_image(pos[k] - pos[i], L, off), axis=1) - a[i] - a[k]
     keep = gap < cutoff
     return pa.table({"i": i[keep], "k": k[keep], "gap": gap[keep]})
+
+
+def correlation_volume_minima(response_forces: Data, response_velocities: Data, collisions: Data, *, by: Names = None) -> pa.Table:
+    """The smallest force and gap inside the correlation volume of each collision with
+    response fields.
+
+    The volume is the ⌈Ω_c⌉ contacts with the largest |Δf| (Ω_c = |Δf|²/f_coll² counts the
+    contacts the response spreads over) and the particles they touch. ``f_min_inside`` is
+    the smallest force before the collision among those contacts, the new one (force 0)
+    excluded; ``h_min_inside`` is the smallest gap between two of those particles that are
+    not in contact (pairs with gap ≤ 1e-9 are contacts). Singular collisions have no
+    response and drop out.
+
+    Returns
+    -------
+    pyarrow.Table
+        ``by...``, ``id``, ``omega_c``, ``n_inside`` (contacts), ``f_min_inside``,
+        ``h_min_inside`` (null without a non-contact pair inside the cut-off of 0.5 diameters).
+    """
+    keys = _names(by)
+    rf, rv, c = _frame(response_forces, "response_forces"), _frame(response_velocities, "response_velocities"), _frame(collisions, "collisions")
+    _require(rf, [*keys, "id", "i", "k", "force", "delta_f"], "response_forces")
+    _require(c, [*keys, "id", "omega_c"], "collisions")
+    oc = c.select(*keys, "id", "omega_c").filter(_finite("omega_c"))
+    rows = []
+    for key, part in rf.join(oc, on=[*keys, "id"]).group_by([*keys, "id"], maintain_order=True):
+        omega = float(part["omega_c"][0])
+        n_in = max(1, min(part.height, int(math.ceil(omega))))
+        inside = part.sort(pl.col("delta_f").abs(), descending=True).head(n_in)
+        old = inside.filter(pl.col("force") > 0)
+        sel = [pl.col(name) == value for name, value in zip([*keys, "id"], key)]
+        v = rv.filter(*sel).sort("particle")
+        axes = [x for x in ("x", "y", "z") if x in v.columns]
+        gaps = pair_gaps(v.select(axes).to_numpy(), v["radius"].to_numpy(), float(v["box_length"][0]),
+                         float(v["lees_edwards_offset"][0]), 0.5 * 2 * float(v["radius"].mean()))  # type: ignore[arg-type]
+        members = np.unique(inside.select("i", "k").to_numpy())
+        g = pl.from_arrow(gaps)
+        assert isinstance(g, pl.DataFrame)
+        g = g.filter(pl.col("i").is_in(members) & pl.col("k").is_in(members) & (pl.col("gap") > 1e-9))
+        rows.append({
+            **dict(zip([*keys, "id"], key)),
+            "omega_c": omega,
+            "n_inside": n_in,
+            "f_min_inside": float(old["force"].min()) if old.height else None,  # type: ignore[arg-type]
+            "h_min_inside": float(g["gap"].min()) if g.height else None,  # type: ignore[arg-type]
+        })
+    _check(len(rows) > 0, "response_forces", "no collision with a response", "the response fields of at least one regular collision")
+    return pl.DataFrame(rows).to_arrow()
 
 
 def constraint_matrix(

@@ -149,7 +149,17 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
             gaps = an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05)
             other["gap"] = an.small_gap_exponent(np.asarray(gaps.column("gap")), h_max=0.01)
     table = an.exponent_table({**fits, **other})
-    per_p = _per_pressure(fits, ts, coll, decor, spectra)
+    extra = []
+    openings = scan(out, "openings").collect() if (out / "openings").is_dir() else None
+    st = pl.from_arrow(an.stationarity(coll, openings, by=run_keys))
+    assert isinstance(st, pl.DataFrame)
+    col = "opened_per_collision" if openings is not None else "opened_at_collision"
+    extra.append(st.group_by("p").agg(pl.col(col).mean().alias("opened_per_collision")))
+    if (out / "response_forces").is_dir():
+        m = pl.from_arrow(an.correlation_volume_minima(scan(out, "response_forces"), scan(out, "response_velocities"), coll, by=run_keys))
+        assert isinstance(m, pl.DataFrame)
+        extra.append(m.group_by("p").agg(pl.col("f_min_inside", "h_min_inside").mean(), pl.len().alias("n_response_fields")))
+    per_p = _per_pressure(fits, ts, coll, decor, spectra, extra)
     adir, fdir = out / "analysis", out / "figures"
     adir.mkdir(exist_ok=True)
     fdir.mkdir(exist_ok=True)
@@ -179,7 +189,8 @@ def _last_snapshots(out: Path, run_keys: list[str]) -> dict[float, tuple[pl.Data
     return res
 
 
-def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataFrame, decor: pl.DataFrame | None, spectra: Mapping[float, np.ndarray]) -> pa.Table:
+def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataFrame, decor: pl.DataFrame | None,
+                  spectra: Mapping[float, np.ndarray], extra: list[pl.DataFrame]) -> pa.Table:
     base = pl.from_arrow(fits["delta_z ~ p"].means)
     assert isinstance(base, pl.DataFrame)
     out = base.select("p", pl.col("y_mean").alias("delta_z"), pl.col("y_sem").alias("delta_z_sem"))
@@ -196,8 +207,10 @@ def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataF
     m = pl.from_arrow(fits["f_coll ~ omega_v*v_coll"].means)
     assert isinstance(m, pl.DataFrame)
     out = out.join(m.select("p", pl.col("x_mean").alias("omega_v_times_v")), on="p")
-    counts = coll.group_by("p").agg(collisions=pl.len(), singular_fraction=pl.col("singular").mean(), opened_per_collision=pl.col("n_opened").mean())
+    counts = coll.group_by("p").agg(collisions=pl.len(), singular_fraction=pl.col("singular").mean())
     out = out.join(counts, on="p")
+    for e in extra:
+        out = out.join(e, on="p", how="left")
     if decor is not None:
         out = out.join(decor.group_by("p").agg(pl.col("decorrelation_strain").mean()), on="p", how="left")
     if spectra:

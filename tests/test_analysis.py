@@ -507,3 +507,20 @@ def test_seed_predictions_hold_the_design_exponents():
     assert set(A.SEED_PREDICTIONS) == set(expected)
     for name, value in expected.items():
         assert A.SEED_PREDICTIONS[name].exponent == pytest.approx(value, abs=0.006)
+
+
+def test_correlation_volume_minima_on_a_hand_built_response():
+    # particles 0-1-2 touching on a line, 3 above 2 at a gap of 0.05; the new contact (1, 3)
+    R = np.array([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0], [3.0, 2.05]])
+    rv = pl.DataFrame({"id": [7] * 4, "particle": [0, 1, 2, 3], "radius": [0.5] * 4, "x": R[:, 0], "y": R[:, 1],
+                       "box_length": [10.0] * 4, "lees_edwards_offset": [0.0] * 4})
+    rf = pl.DataFrame({"id": [7, 7, 7], "i": [0, 1, 1], "k": [1, 2, 3], "force": [2.0, 3.0, 0.0], "delta_f": [0.1, -1.0, 2.0]})
+    # Ω_c = 2: the two contacts of largest |Δf|, (1, 3) and (1, 2); a singular collision drops out
+    coll = pl.DataFrame({"id": [7, 8], "omega_c": [2.0, None]})
+    t = A.correlation_volume_minima(rf, rv, coll).to_pylist()
+    assert len(t) == 1
+    assert t[0]["n_inside"] == 2 and t[0]["f_min_inside"] == 3.0
+    assert t[0]["h_min_inside"] == pytest.approx(0.05, abs=1e-12)
+    # with Ω_c = 3 the weak contact (0, 1) is inside too
+    t3 = A.correlation_volume_minima(rf, rv, coll.with_columns(pl.lit(3.0).alias("omega_c"))).to_pylist()
+    assert t3[0]["f_min_inside"] == 2.0 and t3[0]["n_inside"] == 3 and len(t3) == 1  # id 8 has no fields

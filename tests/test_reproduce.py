@@ -47,7 +47,9 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     assert 0.8 < slope < 1.25
     assert per_p["phi"][-1] > per_p["phi"][0] + 0.01 and per_p["phi"].max() < 0.86
     assert ((per_p["mu"] > 0.05) & (per_p["mu"] < 0.35)).all()
-    assert ((per_p["opened_per_collision"] > 0.8) & (per_p["opened_per_collision"] < 1.05)).all()
+    # (at collisions and between them: 1 − ΔN_c / collisions, ΔN_c ~ 10 here)
+    assert ((per_p["opened_per_collision"] > 0.97) & (per_p["opened_per_collision"] < 1.03)).all()
+    assert (per_p["n_response_fields"] >= 3).all() and (per_p["f_min_inside"] > 0).all()
     for name in ("fig1", "fig2", "fig3", "vs_pressure", "force_distribution", "density_of_states"):
         png = (out / "figures" / f"{name}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000, name
