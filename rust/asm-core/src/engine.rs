@@ -173,14 +173,19 @@ impl<const D: usize> NullOps for PatternOps<'_, D> {
         self.lin.solve(self.j, x, PCG_TOL);
     }
     fn st_norm2(&self, x: &[f64]) -> f64 {
-        let mut v = vec![Vect::<D>::zeros(); self.n];
-        for (c, &(i, k)) in self.pairs.iter().enumerate() {
-            let n = Vect::<D>::from_column_slice(&self.normals[c * D..c * D + D]) * x[c];
-            v[k as usize] += n;
-            v[i as usize] -= n;
-        }
-        v.iter().map(|v| v.norm_squared()).sum()
+        s_transpose::<D>(self.pairs, self.normals, x, self.n).iter().map(|v| v.norm_squared()).sum()
     }
+}
+
+/// $S^\top f$ in particle space for contacts `pairs` with unit normals `normals` (D each).
+fn s_transpose<const D: usize>(pairs: &[(u32, u32)], normals: &[f64], f: &[f64], n: usize) -> Vec<Vect<D>> {
+    let mut v = vec![Vect::<D>::zeros(); n];
+    for (c, &(i, k)) in pairs.iter().enumerate() {
+        let t = Vect::<D>::from_column_slice(&normals[c * D..c * D + D]) * f[c];
+        v[k as usize] += t;
+        v[i as usize] -= t;
+    }
+    v
 }
 
 /// Shift $\rho$ of the proximal solves: factors are of $N + \rho I$ (N's diagonal is 2).
@@ -761,13 +766,7 @@ where
     }
 
     fn vna_of(&self, pairs: &[(u32, u32)], normals: &[f64], f: &[f64]) -> Vec<Vect<D>> {
-        let mut v = vec![Vect::<D>::zeros(); self.pos.len()];
-        for (c, &(i, k)) in pairs.iter().enumerate() {
-            let n = Vect::<D>::from_column_slice(&normals[c * D..c * D + D]);
-            v[k as usize] += n * f[c];
-            v[i as usize] -= n * f[c];
-        }
-        v
+        s_transpose::<D>(pairs, normals, f, self.pos.len())
     }
 
     fn wrap(bx: LeBox, p: &mut Vect<D>) {
