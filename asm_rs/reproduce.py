@@ -143,7 +143,9 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         L, off = float(s["box_length"][0]), float(s["lees_edwards_offset"][0])
         if keep.sum() >= 10:  # a network to speak of (at low p in 2D all can be rattlers)
             forces[p] = c["force"].to_numpy()[keep] / p
-            spectra[p] = an.spectrum(pos, L, off, pairs[keep], k=None if keep.sum() <= 3000 else 600)
+            # the whole spectrum (dense) up to N_c = 8000 (3D N = 2000 has ≈ 5000): D(ω) needs it
+            big = keep.sum() > 8000
+            spectra[p] = an.spectrum(pos, L, off, pairs[keep], k=600 if big else None, method="sparse" if big else "dense")
         if p == top:
             other["theta"] = an.small_force_exponent(np.concatenate([forces[p]]))
             gaps = an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05)
