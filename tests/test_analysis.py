@@ -524,3 +524,21 @@ def test_correlation_volume_minima_on_a_hand_built_response():
     # with Ω_c = 3 the weak contact (0, 1) is inside too
     t3 = A.correlation_volume_minima(rf, rv, coll.with_columns(pl.lit(3.0).alias("omega_c"))).to_pylist()
     assert t3[0]["f_min_inside"] == 2.0 and t3[0]["n_inside"] == 3 and len(t3) == 1  # id 8 has no fields
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_structure_functions_agree_with_the_engine(dim):
+    """On a sheared packing: rattlers, S and the contact gaps as the engine has them."""
+    import asm_rs
+
+    sim = asm_rs.Simulation.prepare(dim=dim, n=64, pressure=100.0, seed=2, equilibration_strain=0.01)
+    sim.run(0.005)
+    R, c, L, off = sim.positions, sim.contacts, sim.box_length, sim.lees_edwards_offset
+    assert np.array_equal(A.rattlers(sim.n, c, dim), sim.rattlers())
+    S = A.constraint_matrix(R, L, off, c)
+    assert abs(S - sim.constraint_matrix()).max() < 1e-12
+    g = pl.from_arrow(A.pair_gaps(R, sim.radii, L, off, 0.05))
+    touching = g.filter(pl.col("gap").abs() < 1e-8).select("i", "k").sort("i", "k").to_numpy()
+    assert np.array_equal(touching, np.sort(c, axis=1)[np.lexsort((c[:, 1], c[:, 0]))])
+    lam = A.spectrum(R, L, off, c)
+    assert np.allclose(np.sort(lam), np.linalg.eigvalsh((S @ S.T).toarray()), atol=1e-10)
