@@ -6,6 +6,7 @@ Layout of a run folder::
     DIR/status.json             state (running, done, interrupted, failed), strain, error, the
                                 strains it was resumed from
     DIR/checkpoint.npz          the last checkpoint (engine state and table positions)
+    DIR/equilibration.npz       while equilibrating by collisions, its last checkpoint
     DIR/<table>/part-000000.parquet, part-000001.parquet, ...
 
 A run of a sweep (:mod:`asm_rs.sweeps`) keeps its tables in the sweep's datasets instead,
@@ -169,13 +170,16 @@ def _progress_line(done: float, text: str, final: bool) -> None:
 
 
 def _status(out: Path, **kw: Any) -> None:
-    """Writes status.json; the strains the run was resumed from (``resumes``) are kept."""
+    """Writes status.json; where the run was resumed from is kept: the strains (``resumes``)
+    and, for an equilibration by collisions, its counts (``equilibration_resumes``)."""
     try:
-        resumes = json.loads((out / "status.json").read_text()).get("resumes", [])
+        before = json.loads((out / "status.json").read_text())
     except (OSError, ValueError):
-        resumes = []
+        before = {}
     d = {"asm_rs_version": __version__, **kw}
-    d.setdefault("resumes", resumes)
+    d.setdefault("resumes", before.get("resumes", []))
+    if "equilibration_resumes" in before:
+        d.setdefault("equilibration_resumes", before["equilibration_resumes"])
     _write_atomic(out / "status.json", lambda p: p.write_text(json.dumps(d, indent=1)))
 
 
@@ -454,8 +458,8 @@ def _savez(path: Path, arrays: dict[str, Any]) -> None:
         np.savez(fh, **arrays)
 
 
-def _load_checkpoint(out: Path) -> tuple[Simulation, dict[str, Any]]:
-    with np.load(out / "checkpoint.npz", allow_pickle=False) as z:
+def _load_checkpoint(out: Path, name: str = "checkpoint.npz") -> tuple[Simulation, dict[str, Any]]:
+    with np.load(out / name, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(str(arrays.pop("meta")))
     refs = {}
@@ -470,16 +474,34 @@ def _load_checkpoint(out: Path) -> tuple[Simulation, dict[str, Any]]:
 
 
 def _prepare(scene: Scene, out: Path) -> Simulation:
-    sim = _prepare_from(scene, out / scene.prepare.start_from) if scene.prepare.start_from is not None else _prepare_random(scene)
-    n = scene.prepare.equilibration_collisions
-    if n:
-        sim.set_observe(response_every=0, pre_state_every=0, fields_every=0)
-        c0 = sim.stats()["collisions"]
-        while sim.stats()["collisions"] - c0 < n:
-            sim.run(scene.run.chunk)
-            sim.take_events()
-        sim.reset_log()
-    return sim
+    return _prepare_from(scene, out / scene.prepare.start_from) if scene.prepare.start_from is not None else _prepare_random(scene)
+
+
+def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: Any) -> None:
+    """Shears until ``prepare.equilibration_collisions`` collisions (``done`` of them before a
+    resume), then restarts the log. It stops at every ``run.chunk`` like a run, canonicalised,
+    and with ``run.checkpoint_seconds`` saves ``equilibration.npz`` there, so that an
+    interrupted equilibration resumes bit for bit."""
+    n = scene.prepare.equilibration_collisions or 0
+    wall, last = scene.run.checkpoint_seconds, time.monotonic()
+    sim.set_observe(response_every=0, pre_state_every=0, fields_every=0)
+    c0 = sim.stats()["collisions"] - done
+    hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:eq100" kills after 100
+    while (done := sim.stats()["collisions"] - c0) < n:
+        sim.run(scene.run.chunk)
+        sim.take_events()
+        sim.canonicalize()
+        if wall is not None and time.monotonic() - last >= wall:
+            state = sim.save_state()
+            meta = {"stats": state.pop("stats"), "equilibrated": sim.stats()["collisions"] - c0, "vc_origins": []}
+            arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
+            _write_atomic(out / "equilibration.npz", lambda p: _savez(p, arrays))
+            status(state="equilibrating", strain=0.0, collisions=meta["equilibrated"])
+            last = time.monotonic()
+            if hook.startswith("KILL:eq") and meta["equilibrated"] >= int(hook[7:]):
+                os.kill(os.getpid(), signal.SIGKILL)
+    sim.reset_log()
+    (out / "equilibration.npz").unlink(missing_ok=True)
 
 
 def _prepare_random(scene: Scene) -> Simulation:
@@ -587,10 +609,18 @@ def run_scene(
     else:
         for name in TABLES:
             shutil.rmtree(table_dir(out, name), ignore_errors=True)
-        status(state="preparing", strain=0.0)
-        if progress:
-            sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n} ...\n")
-        sim = _prepare(scene, out)
+        if resume and (out / "equilibration.npz").is_file():
+            sim, meta = _load_checkpoint(out, "equilibration.npz")
+            done = int(meta["equilibrated"])
+            st = json.loads((out / "status.json").read_text())
+            wall0 = float(st.pop("wall_seconds", 0.0))
+            status(**{**st, "equilibration_resumes": [*st.get("equilibration_resumes", []), done]})
+        else:
+            status(state="preparing", strain=0.0)
+            if progress:
+                sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n} ...\n")
+            sim, done = _prepare(scene, out), 0
+        _equilibrate(sim, scene, out, done, status)
         run = _Run(scene, out, sim, {}, {})
         sim.canonicalize()
         run.at_stop(0.0)

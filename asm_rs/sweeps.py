@@ -244,7 +244,7 @@ def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
     if status.get("state") == "done":
         return {**status, "skipped": True, "wall_s": 0.0, "rows": _rows(out)}
     try:
-        if (out / "checkpoint.npz").is_file():
+        if (out / "checkpoint.npz").is_file() or (out / "equilibration.npz").is_file():
             run_scene(None, out, resume=True)
         else:
             # nothing to resume (a new run, or one that failed while preparing): from scratch

@@ -277,3 +277,24 @@ def test_equilibration_by_collisions(tmp_path):
     c = pl.read_parquet(out / "collisions")
     assert c["strain"].min() >= 0.0 and c["id"].min() == 0  # the log restarted after it
     assert st["collisions"] >= len(c) + 40
+
+
+def test_equilibration_killed_halfway_resumes_bit_for_bit(tmp_path):
+    """An equilibration by collisions checkpoints by wall time; SIGKILLed in it, the run resumes
+    from there and ends as if never interrupted."""
+    scene = SCENE.with_changes(prepare={"equilibration_strain": 0.0, "equilibration_collisions": 150},
+                               run={"strain": 0.03, "checkpoint_seconds": 1e-9})
+    ref = asm_rs.run_scene(scene, tmp_path / "ref")
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(scene.to_toml())
+    out = tmp_path / "b"
+    r = cli("run", str(scene_file), "--out", str(out), env={"ASM_RS_TEST_SIGNAL_AT": "KILL:eq60"})
+    assert r.returncode == -9
+    st = json.loads((out / "status.json").read_text())
+    assert st["state"] == "equilibrating" and 60 <= st["collisions"] < 150
+    assert (out / "equilibration.npz").is_file() and not (out / "checkpoint.npz").exists()
+    r = cli("run", "--resume", str(out))
+    assert r.returncode == 0, r.stderr
+    st = json.loads((out / "status.json").read_text())
+    assert st["state"] == "done" and st["equilibration_resumes"] and not (out / "equilibration.npz").exists()
+    assert_tables_identical(read_all(ref), read_all(out))
