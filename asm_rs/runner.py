@@ -492,13 +492,14 @@ def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: An
         sim.take_events()
         sim.canonicalize()
         if wall is not None and time.monotonic() - last >= wall:
+            done = sim.stats()["collisions"] - c0
             state = sim.save_state()
-            meta = {"stats": state.pop("stats"), "equilibrated": sim.stats()["collisions"] - c0, "vc_origins": []}
+            meta = {"stats": state.pop("stats"), "equilibrated": done, "vc_origins": []}
             arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
             _write_atomic(out / "equilibration.npz", lambda p: _savez(p, arrays))
-            status(state="equilibrating", strain=0.0, collisions=meta["equilibrated"])
+            status(state="equilibrating", strain=0.0, collisions=done)
             last = time.monotonic()
-            if hook.startswith("KILL:eq") and meta["equilibrated"] >= int(hook[7:]):
+            if hook.startswith("KILL:eq") and done >= int(hook[7:]):
                 os.kill(os.getpid(), signal.SIGKILL)
     sim.reset_log()
     (out / "equilibration.npz").unlink(missing_ok=True)
