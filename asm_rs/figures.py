@@ -97,16 +97,18 @@ def collision_snapshot(forces: pl.DataFrame, velocities: pl.DataFrame, path: str
     return event
 
 
-def loglog(table: pl.DataFrame, panels: Sequence[tuple[str, str, str]], path: str | Path, *, fits: pl.DataFrame | None = None, ncols: int = 2) -> None:
-    """Log–log panels of per-pressure means with error bars: each panel is (x, y, title); a
-    column ``<name>_sem`` is drawn as the error bar where present. With ``fits`` (columns
+def loglog(table: pl.DataFrame, panels: Sequence[tuple[str, str, str] | tuple[str, str, str, bool]], path: str | Path, *,
+           fits: pl.DataFrame | None = None, ncols: int = 2) -> None:
+    """Log–log panels of per-pressure means with error bars: each panel is (x, y, title), or
+    (x, y, title, False) for a linear y axis; a column ``<name>_sem`` is drawn as the error
+    bar where present. With ``fits`` (columns
     x, y, exponent, prefactor, predicted), the fitted power law and the seed's slope through
     the data's centre are drawn too."""
     plt = _plt()
     n = len(panels)
     nrows = (n + ncols - 1) // ncols
     fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 4.2 * nrows), squeeze=False)
-    for ax, (x, y, title) in zip(axes.flat, panels):
+    for ax, (x, y, title, *logy) in zip(axes.flat, panels):
         t = table.drop_nulls([x, y]).filter((pl.col(x) > 0) & (pl.col(y) > 0))
         xs, ys = t[x].to_numpy(), t[y].to_numpy()
         yerr = t[f"{y}_sem"].to_numpy() if f"{y}_sem" in t.columns else None
@@ -123,7 +125,7 @@ def loglog(table: pl.DataFrame, panels: Sequence[tuple[str, str, str]], path: st
                     ax.plot(grid, gy * (grid / gx) ** float(pred), "--", color="tab:red", label=f"seed: slope {float(pred):.2f}")
                 ax.legend(fontsize=8)
         ax.set_xscale("log")
-        ax.set_yscale("log")
+        ax.set_yscale("log" if (logy or [True])[0] else "linear")
         ax.set_xlabel(x)
         ax.set_ylabel(y)
         ax.set_title(title, fontsize=10)

@@ -209,6 +209,10 @@ def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataF
     m = pl.from_arrow(fits["f_coll ~ omega_v*v_coll"].means)
     assert isinstance(m, pl.DataFrame)
     out = out.join(m.select("p", pl.col("x_mean").alias("omega_v_times_v")), on="p")
+    # Fig. 2a's x: f_coll over the collisions that opened contacts (those with an f_open)
+    m = pl.from_arrow(fits["f_open ~ f_coll"].means)
+    assert isinstance(m, pl.DataFrame)
+    out = out.join(m.select("p", pl.col("x_mean").alias("f_coll_opening"), pl.col("x_sem").alias("f_coll_opening_sem")), on="p")
     counts = coll.group_by("p").agg(collisions=pl.len(), singular_fraction=pl.col("singular").mean())
     out = out.join(counts, on="p")
     for e in extra:
@@ -244,19 +248,20 @@ def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Tabl
         y, x = key.split(" ~ ")
         rows.append({"x": x, "y": y, "exponent": float(f.fit["exponent"][0].as_py()), "prefactor": float(f.fit["prefactor"][0].as_py()),
                      "predicted": an.SEED_PREDICTIONS[key].exponent})
-    fit_rows = pl.DataFrame(rows)
+    fit_rows = pl.DataFrame(rows).with_columns(
+        x=pl.when(pl.col("y") == "f_open").then(pl.lit("f_coll_opening")).otherwise(pl.col("x")))
     t = pl.from_arrow(per_p)
     assert isinstance(t, pl.DataFrame)
     t = t.with_columns(
         pl.col("f_coll_over_p").alias("f_coll/p"), pl.col("f_coll_over_p_sem").alias("f_coll/p_sem"),
         pl.col("omega_v_times_v").alias("omega_v*v_coll"),
     )
-    figures.loglog(t, [("f_coll", "f_open", "Fig. 2a: f_open vs f_coll"), ("rms_vna", "v_coll", "Fig. 2b: |v_coll| vs V_na")],
+    figures.loglog(t, [("f_coll_opening", "f_open", "Fig. 2a: f_open vs f_coll (collisions that open contacts)"), ("rms_vna", "v_coll", "Fig. 2b: |v_coll| vs V_na")],
                    fdir / "fig2.png", fits=fit_rows)
     figures.loglog(t, [("delta_z", "omega_c", "Fig. 3a: Ω_c vs δz"), ("delta_z", "omega_v", "Fig. 3b: Ω_v vs δz"),
                        ("omega_v*v_coll", "f_coll", "Fig. 3c: f_coll vs Ω_v·v_coll"), ("omega_c", "f_coll/p", "Fig. 3d: f_coll/p vs Ω_c")],
                    fdir / "fig3.png", fits=fit_rows)
-    figures.loglog(t, [("p", "delta_z", "δz vs p"), ("p", "mu", "μ vs p"), ("p", "phi", "φ vs p"), ("p", "f_coll", "f_coll vs p")],
+    figures.loglog(t, [("p", "delta_z", "δz vs p"), ("p", "mu", "μ vs p"), ("p", "phi", "φ vs p", False), ("p", "f_coll", "f_coll vs p")],
                    fdir / "vs_pressure.png", fits=fit_rows)
     if forces:
         curves = {}
