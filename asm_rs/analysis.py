@@ -74,6 +74,7 @@ SEED_PREDICTIONS: Mapping[str, Prediction] = MappingProxyType(
         "rms_vna ~ p": Prediction("V_na ~ p^b", 0.5, "V_na ~ √p"),
         "f_open ~ f_coll": Prediction("f_open ~ f_coll^b", 1.0, "Fig. 2a"),
         "decorrelation_strain ~ p": Prediction("γ_d ~ p^b", -1.0, "appendix C"),
+        "collision_strain ~ p": Prediction("Δγ_c ~ p^b", -1.0, "strain between collisions inside Ω_c (Sect. 6)"),
         "theta": Prediction("P(f/p) ~ (f/p)^θ", THETA, "marginal stability"),
         "gap": Prediction("P(h) ~ h^−γ", 0.38, "marginal stability"),
     }

@@ -130,6 +130,22 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         d = d0.filter(pl.col("decorrelation_strain").is_finite() & (pl.col("decorrelation_strain") > 0))
         if d.height >= 2:
             other["decorrelation_strain ~ p"] = an.power_law_fit(d["p"].to_numpy(), d["decorrelation_strain"].to_numpy())
+    # the strain between collisions inside Ω_c: the system's strain per collision times N/Ω_c
+    if (out / "snapshots").is_dir():
+        n = scan(out, "snapshots").group_by(run_keys).agg(n=pl.col("particle").max() + 1).collect()
+        dg = (
+            coll.group_by(run_keys)
+            .agg(per=(pl.col("strain").max() - pl.col("strain").min()) / (pl.col("collision").max() - pl.col("collision").min()),
+                 omega_c=pl.col("omega_c").mean())
+            .join(n, on=run_keys)
+            .with_columns(collision_strain=pl.col("per") * pl.col("n") / pl.col("omega_c"))
+            .group_by("p").agg(pl.col("collision_strain").mean()).sort("p")
+        )
+        extra_dg = dg
+        if dg.height >= 2:
+            other["collision_strain ~ p"] = an.power_law_fit(dg["p"].to_numpy(), dg["collision_strain"].to_numpy())
+    else:
+        extra_dg = None
     snaps = _last_snapshots(out, run_keys)
     top = max(snaps) if snaps else None
     spectra: dict[float, np.ndarray] = {}
@@ -151,7 +167,7 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
             gaps = an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05)
             other["gap"] = an.small_gap_exponent(np.asarray(gaps.column("gap")), h_max=0.01)
     table = an.exponent_table({**fits, **other})
-    extra = []
+    extra = [] if extra_dg is None else [extra_dg]
     openings = scan(out, "openings").collect() if (out / "openings").is_dir() else None
     st = pl.from_arrow(an.stationarity(coll, openings, by=run_keys))
     assert isinstance(st, pl.DataFrame)
