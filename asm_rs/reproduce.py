@@ -121,6 +121,7 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         "f_open ~ f_coll": fit(coll.filter(pl.col("n_opened") > 0), "f_coll", "f_open_mean"),
     }
     other: dict[str, pa.Table] = {}
+    extra: list[pl.DataFrame] = []  # more per-pressure columns
     vc_dir = out / "velocity_correlation"
     decor: pl.DataFrame | None = None
     if vc_dir.is_dir():
@@ -141,11 +142,9 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
             .with_columns(collision_strain=pl.col("per") * pl.col("n") / pl.col("omega_c"))
             .group_by("p").agg(pl.col("collision_strain").mean()).sort("p")
         )
-        extra_dg = dg
+        extra.append(dg)
         if dg.height >= 2:
             other["collision_strain ~ p"] = an.power_law_fit(dg["p"].to_numpy(), dg["collision_strain"].to_numpy())
-    else:
-        extra_dg = None
     snaps = _last_snapshots(out, run_keys)
     top = max(snaps) if snaps else None
     spectra: dict[float, np.ndarray] = {}
@@ -162,12 +161,11 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
             # the whole spectrum (dense) up to N_c = 8000 (3D N = 2000 has ≈ 5000): D(ω) needs it
             big = keep.sum() > 8000
             spectra[p] = an.spectrum(pos, L, off, pairs[keep], k=600 if big else None, method="sparse" if big else "dense")
-        if p == top:
-            other["theta"] = an.small_force_exponent(np.concatenate([forces[p]]))
+        if p == top and p in forces:
+            other["theta"] = an.small_force_exponent(forces[p])
             gaps = an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05)
             other["gap"] = an.small_gap_exponent(np.asarray(gaps.column("gap")), h_max=0.01)
     table = an.exponent_table({**fits, **other})
-    extra = [] if extra_dg is None else [extra_dg]
     openings = scan(out, "openings").collect() if (out / "openings").is_dir() else None
     st = pl.from_arrow(an.stationarity(coll, openings, by=run_keys))
     assert isinstance(st, pl.DataFrame)
