@@ -294,19 +294,25 @@ def round_half_away(q):
     return np.sign(q) * np.floor(np.abs(q) + 0.5)
 
 
+def min_image(d, L, offset):
+    """The project's Lees–Edwards minimum image of one separation, in plain arithmetic."""
+    d = d.copy()
+    ny = round_half_away(d[1] / L)
+    d[1] -= ny * L
+    d[0] -= ny * offset
+    d[0] -= round_half_away(d[0] / L) * L
+    if len(d) == 3:
+        d[2] -= round_half_away(d[2] / L) * L
+    return d
+
+
 def brute_force_gaps(pos, radii, L, offset, cutoff):
     """All pairs, each with the project's minimum image, in plain loops."""
     out = {}
     n, dim = pos.shape
     for i in range(n):
         for k in range(i + 1, n):
-            d = pos[k] - pos[i]
-            ny = round_half_away(d[1] / L)
-            d[1] -= ny * L
-            d[0] -= ny * offset
-            d[0] -= round_half_away(d[0] / L) * L
-            if dim == 3:
-                d[2] -= round_half_away(d[2] / L) * L
+            d = min_image(pos[k] - pos[i], L, offset)
             h = math.sqrt(float(d @ d)) - radii[i] - radii[k]
             if h < cutoff:
                 out[(i, k)] = h
@@ -353,13 +359,7 @@ def dense_s(pos, L, offset, contacts):
     n, dim = pos.shape
     S = np.zeros((len(contacts), n * dim))
     for c, (i, k) in enumerate(contacts):
-        d = pos[k] - pos[i]
-        ny = round_half_away(d[1] / L)
-        d[1] -= ny * L
-        d[0] -= ny * offset
-        d[0] -= round_half_away(d[0] / L) * L
-        if dim == 3:
-            d[2] -= round_half_away(d[2] / L) * L
+        d = min_image(pos[k] - pos[i], L, offset)
         u = d / np.linalg.norm(d)
         S[c, i * dim : (i + 1) * dim] = -u
         S[c, k * dim : (k + 1) * dim] = u
