@@ -14,6 +14,8 @@ A sweep file names a template scene and the values of each parameter::
 
 and, optionally, ``ladder = "p"``: each run after the first pressure starts from the end of
 the run at the previous pressure (same other parameters) instead of from a random packing.
+With ``ladder_stride = k`` a run starts from the run k pressures before it, so that k
+chains of pressures run side by side (the first k pressures start from random).
 
 Layout of a sweep folder::
 
@@ -97,9 +99,12 @@ class Sweep:
     #: "p": the pressures form a ladder, each run starting from the end of the run at the
     #: previous pressure (``prepare.start_from``) instead of from random
     ladder: str | None = None
+    #: on a ladder, each run starts from the run this many pressures before it
+    ladder_stride: int = 1
 
     @classmethod
-    def build(cls, template: Scene | str | Path | Mapping[str, Any], vary: Mapping[str, Sequence[Any]], ladder: str | None = None) -> Sweep:
+    def build(cls, template: Scene | str | Path | Mapping[str, Any], vary: Mapping[str, Sequence[Any]], ladder: str | None = None,
+              ladder_stride: int = 1) -> Sweep:
         """Validates a template (a Scene, a TOML path or a dict) and the parameters."""
         if isinstance(template, Mapping):
             template = Scene.from_dict(dict(template))
@@ -130,7 +135,9 @@ class Sweep:
                 raise InputError(f"invalid ladder = {ladder!r}: allowed is \"p\", with p among the parameters to vary")
             if template.ensemble.kind != "pressure":
                 raise InputError("invalid ladder = \"p\": allowed only at constant pressure (template ensemble.kind = \"pressure\")")
-        sw = cls(template, tuple(items), ladder)
+        if isinstance(ladder_stride, bool) or not isinstance(ladder_stride, int) or ladder_stride < 1 or (ladder_stride != 1 and ladder is None):
+            raise InputError(f"invalid ladder_stride = {ladder_stride!r}: allowed is an integer >= 1, with ladder = \"p\"")
+        sw = cls(template, tuple(items), ladder, ladder_stride)
         sw.runs()  # every combination must be a valid scene
         return sw
 
@@ -150,9 +157,9 @@ class Sweep:
     def from_dict(cls, data: Mapping[str, Any], base: str | Path = ".") -> Sweep:
         """The structure of the sweep file: ``scene`` (a path relative to ``base``) or
         ``template`` (the scene inline), and ``vary``."""
-        unknown = set(data) - {"scene", "template", "set", "vary", "ladder"}
+        unknown = set(data) - {"scene", "template", "set", "vary", "ladder", "ladder_stride"}
         if unknown:
-            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary, ladder")
+            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary, ladder, ladder_stride")
         if ("scene" in data) == ("template" in data):
             raise InputError("invalid sweep: give exactly one of scene = \"FILE.toml\" and [template]")
         template = Scene.from_dict(data["template"]) if "template" in data else Scene.load(Path(base) / str(data["scene"]))
@@ -167,7 +174,7 @@ class Sweep:
                 template = Scene.from_dict(d)
             except InputError as e:
                 raise InputError(f"invalid sweep set: {e}") from None
-        return cls.build(template, data.get("vary", {}), data.get("ladder"))
+        return cls.build(template, data.get("vary", {}), data.get("ladder"), data.get("ladder_stride", 1))
 
     def runs(self) -> list[Run]:
         """Every combination of the values, in the order of the parameters."""
@@ -193,18 +200,19 @@ class Sweep:
             out.append(Run(tuple(partition), scene))
         if self.ladder is None:
             return out
-        # each run after the first pressure starts from the run at the previous one, with the
-        # same other parameters
+        # each run after the first pressures starts from the run ladder_stride pressures
+        # before it, with the same other parameters
         j = [k for k, _ in self.vary].index("p")
-        last: dict[tuple[Any, ...], Run] = {}
+        last: dict[tuple[Any, ...], list[Run]] = {}
         chained = []
         for r in out:  # for fixed other parameters, the pressures come in their given order
             others = tuple(v for i, (_, v) in enumerate(r.partition) if i != j)
-            prev = last.get(others)
-            if prev is not None:
+            before = last.setdefault(others, [])
+            if len(before) >= self.ladder_stride:
+                prev = before[-self.ladder_stride]
                 rel = "/".join([".."] * len(Path(r.path).parts) + [prev.path])
                 r = Run(r.partition, r.scene.with_changes(prepare={"start_from": rel}), prev.path)
-            last[others] = r
+            before.append(r)
             chained.append(r)
         return chained
 
@@ -212,7 +220,9 @@ class Sweep:
         """The sweep with its template inline (read back by :meth:`from_dict` to an equal sweep)."""
         vary = "\n".join(f"{json.dumps(k)} = [{', '.join(_toml_value(v) for v in vals)}]" for k, vals in self.vary)
         body = "\n".join("[template." + line[1:] if line.startswith("[") else line for line in self.template.to_toml().splitlines())
-        head = f"ladder = {json.dumps(self.ladder)}\n\n" if self.ladder else ""
+        head = f"ladder = {json.dumps(self.ladder)}\n" if self.ladder else ""
+        head += f"ladder_stride = {self.ladder_stride}\n" if self.ladder_stride != 1 else ""
+        head += "\n" if head else ""
         return f"{head}[vary]\n{vary}\n\n{body}\n"
 
 

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import tomllib
 
 import pandas as pd
 import polars as pl
@@ -204,3 +205,20 @@ def test_pressure_ladder_starts_each_run_from_the_previous_pressure(tmp_path):
     assert bad[0]["state"] == "failed" and bad[1]["state"] == "failed" and "not run" in bad[1]["error"]
     with pytest.raises(asm_rs.InputError, match="ladder"):
         asm_rs.Sweep.build(TEMPLATE, {"seed": [1]}, ladder="p")
+
+
+def test_ladder_stride_runs_chains_side_by_side():
+    sw = asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0, 100.0, 300.0, 1000.0], "seed": [1, 2]}, ladder="p", ladder_stride=2)
+    after = {r.path: r.after for r in sw.runs()}
+    for seed in (1, 2):
+        assert after[f"p=10.0/seed={seed}"] is None and after[f"p=30.0/seed={seed}"] is None
+        assert after[f"p=100.0/seed={seed}"] == f"p=10.0/seed={seed}"
+        assert after[f"p=300.0/seed={seed}"] == f"p=30.0/seed={seed}"
+        assert after[f"p=1000.0/seed={seed}"] == f"p=100.0/seed={seed}"
+    again = asm_rs.Sweep.from_dict(tomllib.loads(sw.to_toml()))
+    assert again.ladder_stride == 2 and again.to_toml() == sw.to_toml()
+    for bad in (0, 1.5, True):
+        with pytest.raises(asm_rs.InputError, match="ladder_stride"):
+            asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0]}, ladder="p", ladder_stride=bad)
+    with pytest.raises(asm_rs.InputError, match="ladder_stride"):
+        asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0]}, ladder_stride=2)
