@@ -495,6 +495,7 @@ class _Progress:
         self.out, self.runs, self.enabled = out, runs, enabled
         self.t0 = time.perf_counter()
         self.last = 0.0
+        self.frac0: float | None = None  # the part done before this call (finished runs)
 
     def update(self, results: dict[str, dict[str, Any]], final: bool = False) -> None:
         now = time.perf_counter()
@@ -512,7 +513,9 @@ class _Progress:
                 part = max(part, min(float(st.get("collisions", 0)) / r.scene.run.collisions, 1.0))
             parts += part
         frac = parts / len(self.runs)
+        if self.frac0 is None:
+            self.frac0 = frac
         wall = now - self.t0
-        eta = wall * (1 - frac) / frac if frac > 0 else math.inf
+        eta = wall * (1 - frac) / (frac - self.frac0) if frac > self.frac0 else math.inf
         text = f"runs {done}/{len(self.runs)} done, {failed} failed | {100 * frac:.0f} % | {_mmss(wall)}, eta {_mmss(eta)}"
         _progress_line(frac, text, final)
