@@ -489,11 +489,12 @@ def rattlers(n: int, contacts: npt.ArrayLike, dim: int) -> npt.NDArray[np.bool_]
 
 class Coordination(NamedTuple):
     """Coordination of a contact network: z = 2N_c/N, z over the rattler-free particles
-    (0 if all are rattlers), δz = 2D − z_rattler_free, and the number of rattlers."""
+    (0 if all are rattlers), δz = 2D − z_rattler_free (None if all are rattlers: there is
+    no network to measure), and the number of rattlers."""
 
     z: float
     z_rattler_free: float
-    delta_z: float
+    delta_z: float | None
     n_rattlers: int
 
 
@@ -503,7 +504,7 @@ def delta_z(n: int, contacts: npt.ArrayLike, dim: int) -> Coordination:
     c = _contacts(contacts, int(n))
     n_rf = int(n) - int(rat.sum())
     z_rf = 2.0 * float(np.sum(~(rat[c[:, 0]] | rat[c[:, 1]]))) / n_rf if n_rf else 0.0
-    return Coordination(2.0 * len(c) / n if n else 0.0, z_rf, 2.0 * dim - z_rf, int(rat.sum()))
+    return Coordination(2.0 * len(c) / n if n else 0.0, z_rf, 2.0 * dim - z_rf if n_rf else None, int(rat.sum()))
 
 
 def pair_gaps(

@@ -95,14 +95,17 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         raise InputError(f"invalid out = {str(out)!r}: allowed is the folder of a sweep that varies p")
     run_keys = ["p", *[k for k in coll.columns if k in ("seed", "n", "dim")]]
     units = [k for k in run_keys if k != "p"] + ["block"]
+    # δz is undefined where every particle is a rattler (logs written before this hold 2D there)
+    no_network = pl.when(pl.col("z_rattler_free") > 0).then(pl.col("delta_z"))
     coll = _blocks(coll.sort([*run_keys, "strain"]), run_keys).with_columns(
+        delta_z=no_network,
         v=-pl.col("v_coll"),
         f_coll_over_p=pl.col("f_coll") / pl.col("pressure"),
         f_open_mean=pl.col("f_open").list.mean(),
     )
     # Fig. 3c: <f_coll> against <Ω_v><|v_coll|> (per row Ω_v·<|v|>, so that the mean is the product)
     coll = coll.with_columns(omega_v_times_v=pl.col("omega_v") * pl.col("v").mean().over(run_keys))
-    ts = _blocks(scan(out, "timeseries").collect().sort([*run_keys, "strain"]), run_keys)
+    ts = _blocks(scan(out, "timeseries").collect().sort([*run_keys, "strain"]), run_keys).with_columns(delta_z=no_network)
 
     def fit(data: pl.DataFrame, x: str, y: str) -> an.FitVs:
         return an.fit_vs(data, x, y, by="p", blocks=units)
@@ -228,6 +231,8 @@ def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataF
     assert isinstance(m, pl.DataFrame)
     out = out.join(m.select("p", pl.col("x_mean").alias("f_coll_opening"), pl.col("x_sem").alias("f_coll_opening_sem")), on="p")
     counts = coll.group_by("p").agg(collisions=pl.len(), singular_fraction=pl.col("singular").mean())
+    # the part of the samples with a rattler-free network (δz defined)
+    counts = counts.join(ts.group_by("p").agg(network_fraction=pl.col("delta_z").is_not_null().mean()), on="p")
     out = out.join(counts, on="p")
     for e in extra:
         out = out.join(e, on="p", how="left")

@@ -323,7 +323,9 @@ class _Run:
             dim = self.scene.system.dim
             for name in ("pressure", "shear_stress", "z", "z_rattler_free"):
                 d[name] = col(name)
-            d["delta_z"] = pa.array(2.0 * dim - np.asarray(c["z_rattler_free"])[sel])
+            # null where every particle is a rattler (no network to measure δz on)
+            z_rf = np.asarray(c["z_rattler_free"])[sel]
+            d["delta_z"] = pa.array(np.where(z_rf > 0, 2.0 * dim - z_rf, np.nan), from_pandas=True)
             d["n_rattlers"] = pa.array(np.asarray(c["n_rattlers"])[sel].astype(np.int64))
             d["f_min"] = col("f_min")
             d["rms_vna"] = col("rms_vna")
@@ -378,7 +380,7 @@ class _Run:
                 "kappa": [s.dilation_rate],
                 "z": [2.0 * len(contacts) / s.n],
                 "z_rattler_free": [z_rf],
-                "delta_z": [2.0 * s.dim - z_rf],
+                "delta_z": pa.array([2.0 * s.dim - z_rf if n_rf else None], pa.float64()),
                 "n_rattlers": pa.array([int(rat.sum())], pa.int64()),
                 "vna2": [float(np.sum(s.nonaffine_velocities**2))],
                 "n_contacts": pa.array([len(contacts)], pa.int64()),

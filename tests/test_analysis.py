@@ -266,7 +266,7 @@ def test_rattlers_are_removed_recursively_by_hand():
     assert A.rattlers(6, contacts, 3).tolist() == [True] * 6
     coord = A.delta_z(6, contacts, 2)
     assert coord == A.Coordination(z=20 / 6, z_rattler_free=3.0, delta_z=1.0, n_rattlers=2)
-    assert A.delta_z(6, contacts, 3).z_rattler_free == 0.0
+    assert A.delta_z(6, contacts, 3).z_rattler_free == 0.0 and A.delta_z(6, contacts, 3).delta_z is None
     with pytest.raises(InputError, match="pairs of distinct particles in"):
         A.rattlers(3, [(0, 0)], 2)
 

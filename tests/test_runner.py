@@ -85,7 +85,11 @@ def test_table_contents_follow_the_model(full_run):
     np.testing.assert_allclose(c["f_coll"], -c["omega_v"] * c["v_coll"], rtol=1e-12)
     # the state just before a collision is at the target pressure (constant pressure)
     np.testing.assert_allclose(c["pressure"], 10.0, rtol=1e-8)
-    np.testing.assert_allclose(c["delta_z"], 4.0 - c["z_rattler_free"], rtol=0, atol=1e-12)
+    # δz = 2D - z over the rattler-free particles; null where all 64 are rattlers
+    net = c.filter(pl.col("n_rattlers") < 64)
+    np.testing.assert_allclose(net["delta_z"], 4.0 - net["z_rattler_free"], rtol=0, atol=1e-12)
+    empty = c.filter(pl.col("n_rattlers") == 64)
+    assert empty["delta_z"].is_null().all() and (empty["z_rattler_free"] == 0).all() and c["delta_z"].null_count() == len(empty)
     assert (c["n_opened"] == c["f_open"].list.len()).all()
     assert (c["z"] == 2 * c["n_contacts"] / 64).all()
     ts = pl.read_parquet(full_run / "timeseries")
