@@ -337,9 +337,10 @@ impl NMatrix {
 /// Preconditioned conjugate gradients on the current values of `a` (shifted, active rows),
 /// with the factor of `p` as preconditioner: $P^{-1}$ on the contacts that `p` factorised
 /// active (`map[c]` is contact c's index in `p`, or `usize::MAX`), the diagonal elsewhere.
-/// Replaces `b` by the solution and returns the iterations, or leaves it and returns `None`
-/// when the residual does not fall below `tol |b|` in [`PCG_MAX_ITER`] iterations.
-fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], tol: f64, counts: &mut SolveCounts) -> Option<usize> {
+/// Starts from `x0` (zero without it). Replaces `b` by the solution and returns the
+/// iterations, or leaves it and returns `None` when the residual does not fall below
+/// `tol |b|` in [`PCG_MAX_ITER`] iterations.
+fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], x0: Option<&[f64]>, tol: f64, counts: &mut SolveCounts) -> Option<usize> {
     let m = a.dim();
     let pmask = p.factor_mask.as_ref()?;
     let act: Vec<usize> = (0..m).filter(|&c| a.active[c]).collect();
@@ -368,6 +369,19 @@ fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], tol: f64, counts:
     let mut r = b.to_vec();
     let mut z = vec![0.0; m];
     let mut q = vec![0.0; m];
+    if let Some(x0) = x0 {
+        for &c in &act {
+            x[c] = x0[c];
+        }
+        a.mul(&x, &mut q);
+        for &c in &act {
+            r[c] -= q[c] + a.shift * x[c];
+        }
+        if dot(&r, &r).sqrt() <= tol * bn {
+            b.copy_from_slice(&x);
+            return Some(0);
+        }
+    }
     precond(&r, &mut z, counts);
     let mut d = z.clone();
     let mut rz = dot(&r, &z);
@@ -425,6 +439,8 @@ struct Entry {
     stamp: u64,
     /// $(N + \rho I)^{-1} r$ for the current values, once computed.
     w: Option<Vec<f64>>,
+    /// The last such vector of this pattern, whatever values it was of (empty: none yet).
+    w_last: Vec<f64>,
 }
 
 /// Number of contact patterns kept.
@@ -474,7 +490,7 @@ impl Factors {
                     self.entries.remove(0);
                 }
                 let m = NMatrix::new(pairs, n_particles);
-                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: None });
+                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: None, w_last: Vec::new() });
                 self.entries.len() - 1
             }
         };
@@ -510,11 +526,16 @@ impl Factors {
     /// Solves $(N + \rho I) x = b$ in place for matrix `j` (b zero on masked contacts), to
     /// the relative residual `tol` when the policy iterates.
     pub fn solve(&mut self, j: usize, b: &mut [f64], tol: f64) {
+        self.solve_from(j, b, None, tol)
+    }
+
+    /// [`Factors::solve`], iterating from the guess `x0` when the policy iterates.
+    fn solve_from(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: f64) {
         if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() {
             if let Some(k) = self.latest() {
                 let (a, p) = (&self.entries[j].m, &self.entries[k].m);
                 let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
-                if let Some(it) = pcg(a, p, &map, b, tol, &mut self.counts) {
+                if let Some(it) = pcg(a, p, &map, b, x0, tol, &mut self.counts) {
                     // refactorise once this solve cost more than the average solve since the
                     // last factorisation, that factorisation included (a restart rule that
                     // minimises the mean cost while the iterations grow with the staleness)
@@ -543,7 +564,7 @@ impl Factors {
             if let Some(k) = self.latest() {
                 let p = &self.entries[k].m;
                 let map = index_map(a.pairs(), p.pairs());
-                if pcg(a, p, &map, b, tol, &mut self.counts).is_some() {
+                if pcg(a, p, &map, b, None, tol, &mut self.counts).is_some() {
                     return;
                 }
             }
@@ -580,13 +601,17 @@ impl Factors {
     }
 
     /// $(N + \rho I)^{-1} r$ for matrix `j`, computed once per assembly.
+    /// An iterative policy starts from the last one of this pattern (at nearby positions).
     pub fn solve_r(&mut self, j: usize, r: &[f64], tol: f64) -> Vec<f64> {
         if let Some(w) = &self.entries[j].w {
             return w.clone();
         }
         let mut w = r.to_vec();
-        self.solve(j, &mut w, tol);
+        let last = std::mem::take(&mut self.entries[j].w_last);
+        let guess = (last.len() == r.len()).then_some(&last[..]);
+        self.solve_from(j, &mut w, guess, tol);
         self.entries[j].w = Some(w.clone());
+        self.entries[j].w_last = w.clone();
         w
     }
 }
