@@ -54,6 +54,8 @@ QUICK: dict[str, Any] = {
 }
 
 N_BLOCKS = 10
+#: Snapshots per pressure pooled for P(f/p) and the gaps (the last ones of the first run).
+N_SNAPSHOTS = 10
 
 
 def reproduce(
@@ -148,26 +150,34 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         extra.append(dg)
         if dg.height >= 2:
             other["collision_strain ~ p"] = an.power_law_fit(dg["p"].to_numpy(), dg["collision_strain"].to_numpy())
-    snaps = _last_snapshots(out, run_keys)
+    snaps = _last_snapshots(out, run_keys, N_SNAPSHOTS)
     top = max(snaps) if snaps else None
     spectra: dict[float, np.ndarray] = {}
     forces: dict[float, np.ndarray] = {}
-    for p, (s, c) in sorted(snaps.items()):
-        # the rattler-free network of the run's last snapshot
-        pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
-        pairs = c.select("i", "k").to_numpy()
-        rat = an.rattlers(len(pos), pairs, pos.shape[1])
-        keep = ~(rat[pairs[:, 0]] | rat[pairs[:, 1]])
-        L, off = float(s["box_length"][0]), float(s["lees_edwards_offset"][0])
-        if keep.sum() >= 10:  # a network to speak of (at low p in 2D all can be rattlers)
-            forces[p] = c["force"].to_numpy()[keep] / p
-            # the whole spectrum (dense) up to N_c = 8000 (3D N = 2000 has ≈ 5000): D(ω) needs it
-            big = keep.sum() > 8000
-            spectra[p] = an.spectrum(pos, L, off, pairs[keep], k=600 if big else None, method="sparse" if big else "dense")
-        if p == top and p in forces:
+    for p, frames in sorted(snaps.items()):
+        # the rattler-free networks of the run's last snapshots that have one (at low p the
+        # whole packing can be rattlers); P(f/p) and the gaps pool them, D(ω) is the newest's
+        f_parts, h_parts = [], []
+        for s, c in frames:
+            pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
+            pairs = c.select("i", "k").to_numpy()
+            rat = an.rattlers(len(pos), pairs, pos.shape[1])
+            keep = ~(rat[pairs[:, 0]] | rat[pairs[:, 1]])
+            if keep.sum() < 10:
+                continue
+            L, off = float(s["box_length"][0]), float(s["lees_edwards_offset"][0])
+            f_parts.append(c["force"].to_numpy()[keep] / p)
+            if p not in spectra:
+                # the whole spectrum (dense) up to N_c = 8000 (3D N = 2000 has ≈ 5000): D(ω) needs it
+                big = keep.sum() > 8000
+                spectra[p] = an.spectrum(pos, L, off, pairs[keep], k=600 if big else None, method="sparse" if big else "dense")
+            if p == top:
+                h_parts.append(np.asarray(an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05).column("gap")))
+        if f_parts:
+            forces[p] = np.concatenate(f_parts)
+        if h_parts:
             other["theta"] = an.small_force_exponent(forces[p])
-            gaps = an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05)
-            other["gap"] = an.small_gap_exponent(np.asarray(gaps.column("gap")), h_max=0.01)
+            other["gap"] = an.small_gap_exponent(np.concatenate(h_parts), h_max=0.01)
     table = an.exponent_table({**fits, **other})
     openings = scan(out, "openings").collect() if (out / "openings").is_dir() else None
     st = pl.from_arrow(an.stationarity(coll, openings, by=run_keys))
@@ -190,8 +200,9 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
     return {"per_pressure": per_p, "exponents": table, "fits": pa.concat_tables([f.fit.append_column("quantity", pa.array([k])) for k, f in fits.items()])}
 
 
-def _last_snapshots(out: Path, run_keys: list[str]) -> dict[float, tuple[pl.DataFrame, pl.DataFrame]]:
-    """The last snapshot (particles, contacts) of the first run at each pressure."""
+def _last_snapshots(out: Path, run_keys: list[str], last: int) -> dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]]:
+    """The ``last`` snapshots (particles, contacts) of the first run at each pressure, newest
+    first."""
     if not (out / "snapshots").is_dir():
         return {}
     s = scan(out, "snapshots").collect()
@@ -201,10 +212,11 @@ def _last_snapshots(out: Path, run_keys: list[str]) -> dict[float, tuple[pl.Data
         first = part.sort(run_keys).head(1)
         sel = [pl.col(k) == first[k][0] for k in run_keys]
         sp = part.filter(*sel)
-        t = float(sp["strain"].max())  # type: ignore[arg-type]
-        sp = sp.filter(pl.col("strain") == t).sort("particle")
-        cp = c.filter(*sel, pl.col("strain") == t)
-        res[float(p)] = (sp, cp)  # type: ignore[arg-type]
+        cp = c.filter(*sel)
+        strains = sorted(set(sp["strain"].to_list()), reverse=True)[:last]
+        res[float(p)] = [  # type: ignore[index]
+            (sp.filter(pl.col("strain") == t).sort("particle"), cp.filter(pl.col("strain") == t)) for t in strains
+        ]
     return res
 
 
