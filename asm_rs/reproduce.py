@@ -299,13 +299,13 @@ def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Tabl
         for p, fp in forces.items():
             h = an.force_distribution(fp, 1.0, bins=40)
             curves[f"p = {p:g}"] = (h["center"].to_numpy(), h["density"].to_numpy())
-        figures.curves(curves, fdir / "force_distribution.png", xlabel="f / p", ylabel="P(f / p)", title="force distribution (rattler-free, last snapshot)")
+        figures.curves(curves, fdir / "force_distribution.png", xlabel="f / p", ylabel="P(f / p)", title="force distribution (rattler-free networks of the last snapshots)")
     if spectra:
         curves = {}
         for p, lam in spectra.items():
             d = an.density_of_states(lam, bins=30)
             curves[f"p = {p:g}"] = (d["center"].to_numpy(), d["density"].to_numpy())
-        figures.curves(curves, fdir / "density_of_states.png", xlabel="ω", ylabel="D(ω)", title="spectrum of N (rattler-free, last snapshot)")
+        figures.curves(curves, fdir / "density_of_states.png", xlabel="ω", ylabel="D(ω)", title="spectrum of N (rattler-free network, newest snapshot with one)")
     if (out / "response_forces").is_dir() and "z" not in scan(out, "response_velocities").collect_schema().names():
         rf = scan(out, "response_forces").collect()
         rv = scan(out, "response_velocities").collect()
