@@ -50,6 +50,14 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     # (at collisions and between them: 1 − ΔN_c / collisions, ΔN_c ~ 10 here)
     assert ((per_p["opened_per_collision"] > 0.97) & (per_p["opened_per_collision"] < 1.03)).all()
     assert (per_p["n_response_fields"] >= 3).all() and (per_p["f_min_inside"] > 0).all()
+    # δz is a mean over the samples that have a rattler-free network (null elsewhere), and
+    # network_fraction is their share (0.58 at p = 10 here, 1 at p = 1000)
+    ts = asm_rs.scan(out, "timeseries").collect()
+    for row in per_p.iter_rows(named=True):
+        t = ts.filter(pl.col("p") == row["p"])
+        assert row["network_fraction"] == pytest.approx(t["delta_z"].is_not_null().mean(), rel=1e-12)
+        assert (t.filter(pl.col("delta_z").is_null())["n_rattlers"] == 128).all()
+    assert per_p["network_fraction"][0] < 0.9 and per_p["network_fraction"][-1] == 1.0
     for name in ("fig1", "fig2", "fig3", "vs_pressure", "force_distribution", "density_of_states"):
         png = (out / "figures" / f"{name}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000, name
