@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Literal, TypedDict
+from typing import Literal, TypedDict, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -317,7 +317,7 @@ class Simulation:
     @property
     def accuracy(self) -> Accuracy:
         """The accuracy knobs in force."""
-        return Accuracy(**self._sim.accuracy())
+        return cast(Accuracy, self._sim.accuracy())
 
     def constraint_matrix(self) -> sp.csr_matrix:
         """S as a (N_c × ND) CSR matrix, rows in the order of :attr:`contacts`: row c holds

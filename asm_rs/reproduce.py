@@ -214,7 +214,7 @@ def _last_snapshots(out: Path, run_keys: list[str], last: int) -> dict[float, li
         sp = part.filter(*sel)
         cp = c.filter(*sel)
         strains = sorted(set(sp["strain"].to_list()), reverse=True)[:last]
-        res[float(p)] = [  # type: ignore[index]
+        res[float(p)] = [
             (sp.filter(pl.col("strain") == t).sort("particle"), cp.filter(pl.col("strain") == t)) for t in strains
         ]
     return res

@@ -407,7 +407,7 @@ def _convert(tp: Any, value: Any, path: str, check: tuple[Any, str] | None) -> A
         if value is None:
             return None
         return _convert(inner, value, path, check)
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if tp is AccuracySpec and isinstance(value, str):
             value = _preset(value, path)
         if isinstance(value, tp):

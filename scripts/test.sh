@@ -8,5 +8,7 @@ python3 -m venv .venv
 .venv/bin/python -m pip install -q -e ".[test]"
 echo "== cargo test (asm-core, no Python) =="
 cargo test --release -p asm-core
+echo "== mypy (the typed package) =="
+.venv/bin/python -m mypy
 echo "== pytest =="
 .venv/bin/python -m pytest -q "$@"

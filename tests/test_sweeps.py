@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-import tomllib
 
 import pandas as pd
 import polars as pl
@@ -15,6 +14,7 @@ import pytest
 
 import asm_rs
 from asm_rs import scene as S
+from asm_rs.scene import tomllib
 from test_runner import assert_tables_identical
 
 TEMPLATE = S.Scene(
