@@ -505,12 +505,16 @@ class _Progress:
         done = sum(1 for r in results.values() if r.get("state") == "done")
         failed = sum(1 for r in results.values() if r.get("state") == "failed")
         # each run's part done: of its strain, or of its collisions if it asks for a number
+        # (then with those of an equilibration by collisions)
         parts = 0.0
         for r in self.runs:
             st = results.get(r.path) or _read_json(self.out / "runs" / r.path / "status.json")
-            part = 1.0 if st.get("state") in ("done", "failed") else min(float(st.get("strain", 0.0)) / r.scene.run.strain, 1.0)
-            if r.scene.run.collisions and st.get("state") not in ("done", "failed"):
-                part = max(part, min(float(st.get("collisions", 0)) / r.scene.run.collisions, 1.0))
+            state = st.get("state")
+            part = 1.0 if state in ("done", "failed") else min(float(st.get("strain", 0.0)) / r.scene.run.strain, 1.0)
+            if r.scene.run.collisions and state in ("equilibrating", "running"):
+                eq = r.scene.prepare.equilibration_collisions or 0
+                n = float(st.get("collisions", 0)) + (eq if state == "running" else 0)
+                part = max(part, min(n / (eq + r.scene.run.collisions), 1.0))
             parts += part
         frac = parts / len(self.runs)
         if self.frac0 is None:

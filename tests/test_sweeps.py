@@ -222,3 +222,17 @@ def test_ladder_stride_runs_chains_side_by_side():
             asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0]}, ladder="p", ladder_stride=bad)
     with pytest.raises(asm_rs.InputError, match="ladder_stride"):
         asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0]}, ladder_stride=2)
+
+
+def test_progress_counts_equilibration_and_run_collisions(tmp_path, capsys):
+    from asm_rs.sweeps import _Progress
+
+    template = TEMPLATE.with_changes(prepare={"equilibration_strain": 0.0, "equilibration_collisions": 100}, run={"collisions": 300})
+    runs = asm_rs.Sweep.build(template, {"p": [10.0, 30.0, 100.0, 300.0]}).runs()
+    states = [{"state": "done"}, {"state": "equilibrating", "collisions": 50}, {"state": "running", "collisions": 200}, {}]
+    for r, st in zip(runs, states):
+        (tmp_path / "runs" / r.path).mkdir(parents=True)
+        (tmp_path / "runs" / r.path / "status.json").write_text(json.dumps(st))
+    _Progress(tmp_path, runs, True).update({}, final=True)
+    # (1 + 50/400 + 300/400 + 0) / 4 runs
+    assert "runs 0/4 done, 0 failed | 47 % |" in capsys.readouterr().err
