@@ -63,6 +63,8 @@ _DZ = (1 + THETA) / (4 + 2 * THETA)
 SEED_PREDICTIONS: Mapping[str, Prediction] = MappingProxyType(
     {
         "delta_z ~ p": Prediction("δz ~ p^b", -_DZ, "−(1+θ)/(4+2θ) ≈ −0.30"),
+        # the same prediction with rattlers kept: how much the exponent owes to their removal
+        "delta_z_raw ~ p": Prediction("2D − z ~ p^b (rattlers kept)", -_DZ, "δz's, as a check of the rattler definition"),
         "omega_c ~ delta_z": Prediction("Ω_c ~ δz^b", -1.0, "Ω_c ~ 1/δz (Fig. 3a)"),
         "omega_v ~ delta_z": Prediction("Ω_v ~ δz^b", -1.0, "Ω_v ~ 1/δz (Fig. 3b)"),
         "omega_c ~ p": Prediction("Ω_c ~ p^b", _DZ, "(1+θ)/(4+2θ) ≈ 0.30"),

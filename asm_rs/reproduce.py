@@ -108,12 +108,16 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
     # Fig. 3c: <f_coll> against <Ω_v><|v_coll|> (per row Ω_v·<|v|>, so that the mean is the product)
     coll = coll.with_columns(omega_v_times_v=pl.col("omega_v") * pl.col("v").mean().over(run_keys))
     ts = _blocks(scan(out, "timeseries").collect().sort([*run_keys, "strain"]), run_keys).with_columns(delta_z=no_network)
+    # 2D − z with the rattlers kept (the dimension: a partition column, or the sweep's)
+    dim = pl.col("dim") if "dim" in ts.columns else pl.lit(Sweep.load(out / "sweep.toml").template.system.dim)
+    ts = ts.with_columns(delta_z_raw=2.0 * dim - pl.col("z"))
 
     def fit(data: pl.DataFrame, x: str, y: str) -> an.FitVs:
         return an.fit_vs(data, x, y, by="p", blocks=units)
 
     fits: dict[str, an.FitVs] = {
         "delta_z ~ p": fit(ts, "pressure", "delta_z"),
+        "delta_z_raw ~ p": fit(ts, "pressure", "delta_z_raw"),
         "omega_c ~ delta_z": fit(coll, "delta_z", "omega_c"),
         "omega_v ~ delta_z": fit(coll, "delta_z", "omega_v"),
         "omega_c ~ p": fit(coll, "pressure", "omega_c"),
@@ -225,6 +229,9 @@ def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataF
     base = pl.from_arrow(fits["delta_z ~ p"].means)
     assert isinstance(base, pl.DataFrame)
     out = base.select("p", pl.col("y_mean").alias("delta_z"), pl.col("y_sem").alias("delta_z_sem"))
+    raw = pl.from_arrow(fits["delta_z_raw ~ p"].means)
+    assert isinstance(raw, pl.DataFrame)
+    out = out.join(raw.select("p", pl.col("y_mean").alias("delta_z_raw"), pl.col("y_sem").alias("delta_z_raw_sem")), on="p")
     for col in ("phi", "mu", "z"):
         out = out.join(ts.group_by("p").agg(pl.col(col).mean(), (pl.col(col).std() / pl.len().sqrt()).alias(f"{col}_sem")), on="p")
     for name, key in (("omega_c", "omega_c ~ p"), ("omega_v", "omega_v ~ p"), ("f_coll", "f_coll ~ p"), ("rms_vna", "rms_vna ~ p")):

@@ -499,7 +499,7 @@ def test_exponent_table_puts_each_prediction_beside_its_measurement():
 
 def test_seed_predictions_hold_the_design_exponents():
     expected = {
-        "delta_z ~ p": -0.30, "f_coll ~ p": 0.80, "omega_c ~ delta_z": -1, "omega_v ~ delta_z": -1,
+        "delta_z ~ p": -0.30, "delta_z_raw ~ p": -0.30, "f_coll ~ p": 0.80, "omega_c ~ delta_z": -1, "omega_v ~ delta_z": -1,
         "omega_c ~ p": 0.30, "omega_v ~ p": 0.30, "f_coll/p ~ omega_c": -1 / 1.44, "f_coll ~ omega_v*v_coll": 1,
         "v_coll ~ rms_vna": 1, "rms_vna ~ p": 0.5, "f_open ~ f_coll": 1, "decorrelation_strain ~ p": -1,
         "collision_strain ~ p": -1,
