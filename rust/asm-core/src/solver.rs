@@ -208,6 +208,21 @@ impl NMatrix {
         4.0 * (self.l_values.len() + self.row_idx.len()) as f64
     }
 
+    /// The cost of one numeric factorisation in the units of [`NMatrix::iteration_flops`]:
+    /// its time is not proportional to its flops (the large supernodes of a 3D factor run
+    /// at 4× the flop rate of a solve, the simplicial 2D factor at half of it). Measured here
+    /// on the recorded states (2D N = 256, 1024; 3D N = 256, 2000, 2048), a factorisation
+    /// takes $6\,(F/I)^{0.3}$ iterations (9.7 to 20.5 of them, within 20 %), F and I the
+    /// flops of each: a deterministic model, so that when to refactorise does not depend on
+    /// the machine's load.
+    fn factor_cost(&self) -> f64 {
+        let i = self.iteration_flops();
+        if i == 0.0 {
+            return 0.0;
+        }
+        i * 6.0 * (self.factor_flops() / i).powf(0.3)
+    }
+
     /// Fills the values from the contact normals (`normals[c]` is $n_c$, flat, `d` components
     /// each). Contacts with `mask[c] == false` are decoupled (unit diagonal, no coupling), so
     /// that a network with contacts removed keeps the pattern of the full one; right-hand
@@ -452,8 +467,9 @@ pub struct Factors {
     policy: SolverPolicy,
     entries: Vec<Entry>,
     stamp: u64,
-    /// Work since the last factorisation, in flops: the factorisation, then every PCG
-    /// iteration; and the number of PCG solves it served.
+    /// Work since the last factorisation, in flops of PCG iterations: the factorisation
+    /// (`NMatrix::factor_cost`), then every PCG iteration; and the number of PCG solves it
+    /// served.
     since_flops: f64,
     since_solves: u64,
     /// Work done so far.
@@ -514,7 +530,7 @@ impl Factors {
         self.counts.symbolic += e.m.factorize() as u64;
         self.counts.numeric += 1;
         e.stamp = self.stamp;
-        self.since_flops = e.m.factor_flops();
+        self.since_flops = e.m.factor_cost();
         self.since_solves = 0;
     }
 
