@@ -161,20 +161,21 @@ def _mmss(seconds: float) -> str:
     return "--" if not math.isfinite(seconds) else f"{int(seconds) // 60}m{int(seconds) % 60:02d}s"
 
 
-_LOG_LINE = [-math.inf]  # when the last line went to a stderr that is not a terminal
+_last_log_line = -math.inf  # when the last line went to a stderr that is not a terminal
 
 
 def _progress_line(done: float, text: str, final: bool) -> None:
     """One progress bar on stderr, redrawn in place; into a log file (not a terminal), one
     line a minute."""
+    global _last_log_line
     bar = f"[{'#' * int(28 * done):<28}] {text}"
     if sys.stderr.isatty():
         sys.stderr.write(f"\r{bar} " + ("\n" if final else ""))
     else:
         now = time.perf_counter()
-        if not final and now - _LOG_LINE[0] < 60.0:
+        if not final and now - _last_log_line < 60.0:
             return
-        _LOG_LINE[0] = now
+        _last_log_line = now
         sys.stderr.write(bar + "\n")
     sys.stderr.flush()
 
