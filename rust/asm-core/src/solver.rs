@@ -452,10 +452,10 @@ struct Entry {
     mask: Vec<bool>,
     /// Order of the last factorisation (the most recent factor preconditions PCG).
     stamp: u64,
-    /// $(N + \rho I)^{-1} r$ for the current values, once computed.
-    w: Option<Vec<f64>>,
-    /// The last such vector of this pattern, whatever values it was of (empty: none yet).
-    w_last: Vec<f64>,
+    /// The last $(N + \rho I)^{-1} r$ computed on this pattern (empty: none yet), and whether
+    /// it is of the current values.
+    w: Vec<f64>,
+    w_current: bool,
 }
 
 /// Number of contact patterns kept.
@@ -506,7 +506,7 @@ impl Factors {
                     self.entries.remove(0);
                 }
                 let m = NMatrix::new(pairs, n_particles);
-                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: None, w_last: Vec::new() });
+                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: Vec::new(), w_current: false });
                 self.entries.len() - 1
             }
         };
@@ -519,7 +519,7 @@ impl Factors {
             e.epoch = epoch;
             e.mask.clear();
             e.mask.extend_from_slice(mask);
-            e.w = None;
+            e.w_current = false;
         }
         j
     }
@@ -619,16 +619,14 @@ impl Factors {
     /// $(N + \rho I)^{-1} r$ for matrix `j`, computed once per assembly.
     /// An iterative policy starts from the last one of this pattern (at nearby positions).
     pub fn solve_r(&mut self, j: usize, r: &[f64], tol: f64) -> Vec<f64> {
-        if let Some(w) = &self.entries[j].w {
-            return w.clone();
+        if !self.entries[j].w_current {
+            let mut w = r.to_vec();
+            let last = std::mem::take(&mut self.entries[j].w);
+            self.solve_from(j, &mut w, (last.len() == r.len()).then_some(&last[..]), tol);
+            self.entries[j].w = w;
+            self.entries[j].w_current = true;
         }
-        let mut w = r.to_vec();
-        let last = std::mem::take(&mut self.entries[j].w_last);
-        let guess = (last.len() == r.len()).then_some(&last[..]);
-        self.solve_from(j, &mut w, guess, tol);
-        self.entries[j].w = Some(w.clone());
-        self.entries[j].w_last = w.clone();
-        w
+        self.entries[j].w.clone()
     }
 }
 #[cfg(test)]
