@@ -176,7 +176,10 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
                 big = keep.sum() > 8000
                 spectra[p] = an.spectrum(pos, L, off, pairs[keep], k=600 if big else None, method="sparse" if big else "dense")
             if p == top:
-                h_parts.append(np.asarray(an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05).column("gap")))
+                # the gaps between network particles: rattlers' gaps are not those of the packing
+                g = an.pair_gaps(pos, s["radius"].to_numpy(), L, off, 0.05)
+                i, k = g.column("i").to_numpy(), g.column("k").to_numpy()
+                h_parts.append(g.column("gap").to_numpy()[~(rat[i] | rat[k])])
         if f_parts:
             forces[p] = np.concatenate(f_parts)
         if h_parts:

@@ -11,7 +11,7 @@ import pytest
 
 import asm_rs
 from asm_rs import analysis as an
-from asm_rs.reproduce import reproduce
+from asm_rs.reproduce import N_SNAPSHOTS, reproduce
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +58,23 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
         assert row["network_fraction"] == pytest.approx(t["delta_z"].is_not_null().mean(), rel=1e-12)
         assert (t.filter(pl.col("delta_z").is_null())["n_rattlers"] == 128).all()
     assert per_p["network_fraction"][0] < 0.9 and per_p["network_fraction"][-1] == 1.0
+    # the gap exponent is of the pairs of network particles (rattlers' gaps left out) in the
+    # last snapshots at the top pressure
+    s = asm_rs.scan(out, "snapshots").filter(pl.col("p") == 1000.0).collect()
+    c = asm_rs.scan(out, "snapshot_contacts").filter(pl.col("p") == 1000.0).collect()
+    gaps, n_rattler_gaps = [], 0
+    for t in sorted(set(s["strain"].to_list()), reverse=True)[:N_SNAPSHOTS]:
+        st = s.filter(pl.col("strain") == t).sort("particle")
+        pairs = c.filter(pl.col("strain") == t).select("i", "k").to_numpy()
+        rat = an.rattlers(128, pairs, 2)
+        g = an.pair_gaps(st.select("x", "y").to_numpy(), st["radius"].to_numpy(), st["box_length"][0],
+                         st["lees_edwards_offset"][0], 0.05).to_pydict()
+        h, out_net = np.asarray(g["gap"]), rat[g["i"]] | rat[g["k"]]
+        gaps.append(h[~out_net])
+        n_rattler_gaps += int((out_net & (h > 1e-9) & (h <= 0.01)).sum())
+    assert n_rattler_gaps > 0  # in the fit window: the check below tells the two sets apart
+    gamma = an.small_gap_exponent(np.concatenate(gaps), h_max=0.01)["exponent"][0].as_py()
+    assert ex.filter(pl.col("quantity") == "gap")["measured"][0] == pytest.approx(gamma, rel=1e-12)
     for name in ("fig1", "fig2", "fig3", "vs_pressure", "force_distribution", "density_of_states"):
         png = (out / "figures" / f"{name}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000, name

@@ -1,0 +1,144 @@
+"""What the seed sweep's exponents owe to the choices behind them, after
+``asm-rs reproduce``:
+
+    python examples/seed_checks.py runs/seed_3d [--out docs/seed_3d/checks.md]
+
+- **Local exponents**: the slope between each pair of neighbouring pressures, from the
+  per-pressure means and their standard errors (``analysis/per_pressure.parquet``). A slope
+  that drifts with p says the fit across all pressures averages a crossover.
+- **θ and the gap exponent at each pressure**, in several fit windows, over the last
+  snapshots of the first run at each pressure (as ``reproduce`` pools them), with the gaps
+  of all pairs and of the rattler-free network only. The intervals are bootstraps over the
+  pooled values, which treat the snapshots as independent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+import asm_rs
+from asm_rs import analysis as an
+
+#: (y, x) pairs of per-pressure columns, under the exponent table's keys
+LOCAL = {
+    "delta_z ~ p": ("delta_z", "p"),
+    "delta_z_raw ~ p": ("delta_z_raw", "p"),
+    "omega_c ~ delta_z": ("omega_c", "delta_z"),
+    "omega_v ~ delta_z": ("omega_v", "delta_z"),
+    "omega_c ~ p": ("omega_c", "p"),
+    "omega_v ~ p": ("omega_v", "p"),
+    "f_coll ~ p": ("f_coll", "p"),
+    "f_coll/p ~ omega_c": ("f_coll_over_p", "omega_c"),
+    "v_coll ~ rms_vna": ("v_coll", "rms_vna"),
+    "rms_vna ~ p": ("rms_vna", "p"),
+    "decorrelation_strain ~ p": ("decorrelation_strain", "p"),
+    "collision_strain ~ p": ("collision_strain", "p"),
+}
+F_FRACTIONS = (0.01, 0.02, 0.05, 0.1)
+H_MAX = (1e-3, 3e-3, 1e-2, 3e-2)
+N_SNAPSHOTS = 10
+
+
+def local_exponents(per_p: pl.DataFrame) -> pa.Table:
+    """Slopes d ln y / d ln x between neighbouring pressures, ± one standard error."""
+    per_p = per_p.sort("p")
+    rows: dict[str, list[object]] = {"quantity": [], "predicted": []}
+    ps = per_p["p"].to_list()
+    pairs = [f"{ps[j]:g}-{ps[j + 1]:g}" for j in range(len(ps) - 1)]
+    for name in pairs:
+        rows[name] = []
+    for key, (y, x) in LOCAL.items():
+        rows["quantity"].append(key)
+        rows["predicted"].append(round(an.SEED_PREDICTIONS[key].exponent, 3))
+        for j, name in enumerate(pairs):
+            a, b = per_p.row(j, named=True), per_p.row(j + 1, named=True)
+            if not all(isinstance(r[c], float) and r[c] > 0 for r in (a, b) for c in (x, y)):
+                rows[name].append("")
+                continue
+            dx, dy = math.log(b[x] / a[x]), math.log(b[y] / a[y])
+            slope = dy / dx
+            # relative standard errors (0 where the table has none: the pressure, γ_d, Δγ_c)
+            rel = [(r.get(f"{c}_sem") or 0.0) / r[c] for r in (a, b) for c in (y, x)]
+            err = math.sqrt(rel[0] ** 2 + rel[2] ** 2 + slope**2 * (rel[1] ** 2 + rel[3] ** 2)) / abs(dx)
+            rows[name].append(f"{slope:.3f} ± {err:.3f}" if err > 0 else f"{slope:.3f}")
+    return pa.table(rows)
+
+
+def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
+    """θ for several f_max fractions, γ for several h_max, at each pressure."""
+    snaps = asm_rs.scan(out, "snapshots").collect()
+    contacts = asm_rs.scan(out, "snapshot_contacts").collect()
+    theta: dict[str, list[object]] = {"p": [], "n_forces": []}
+    gamma: dict[str, list[object]] = {"p": [], "pairs": [], "n_gaps": []}
+    for p in sorted(set(snaps["p"].to_list())):
+        sp, cp = snaps.filter(pl.col("p") == p), contacts.filter(pl.col("p") == p)
+        seed = sp["seed"].min()
+        sp, cp = sp.filter(pl.col("seed") == seed), cp.filter(pl.col("seed") == seed)
+        forces, gaps_all, gaps_net = [], [], []
+        for t in sorted(set(sp["strain"].to_list()), reverse=True)[:N_SNAPSHOTS]:
+            s, c = sp.filter(pl.col("strain") == t).sort("particle"), cp.filter(pl.col("strain") == t)
+            pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
+            pairs = c.select("i", "k").to_numpy()
+            rat = an.rattlers(len(pos), pairs, pos.shape[1])
+            keep = ~(rat[pairs[:, 0]] | rat[pairs[:, 1]])
+            if keep.sum() < 10:
+                continue  # no rattler-free network
+            forces.append(c["force"].to_numpy()[keep])
+            g = an.pair_gaps(pos, s["radius"].to_numpy(), float(s["box_length"][0]), float(s["lees_edwards_offset"][0]), max(H_MAX))
+            h, i, k = (g.column(n).to_numpy() for n in ("gap", "i", "k"))
+            gaps_all.append(h)
+            gaps_net.append(h[~(rat[i] | rat[k])])
+        if not forces:
+            continue
+        f = np.concatenate(forces)
+        theta["p"].append(p)
+        theta["n_forces"].append(int((f > 0).sum()))
+        for frac in F_FRACTIONS:
+            r = an.small_force_exponent(f, f_max_fraction=frac).to_pylist()[0]
+            theta.setdefault(f"f_max_fraction={frac:g}", []).append(_interval(r))
+        for label, parts in (("all", gaps_all), ("rattler-free", gaps_net)):
+            h = np.concatenate(parts)
+            gamma["p"].append(p)
+            gamma["pairs"].append(label)
+            gamma["n_gaps"].append(int(((h > 1e-9) & (h <= 1e-2)).sum()))
+            for h_max in H_MAX:
+                r = an.small_gap_exponent(h, h_max=h_max).to_pylist()[0]
+                gamma.setdefault(f"h_max={h_max:g}", []).append(_interval(r))
+    return pa.table(theta), pa.table(gamma)
+
+
+def _interval(r: dict[str, float]) -> str:
+    return f"{r['exponent']:.3f} [{r['exponent_low']:.3f}, {r['exponent_high']:.3f}]"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dir", type=Path, help="a sweep folder that asm-rs reproduce has analysed")
+    ap.add_argument("--out", type=Path, help="also write the tables to this Markdown file")
+    args = ap.parse_args()
+    per_p = pl.read_parquet(args.dir / "analysis" / "per_pressure.parquet")
+    theta, gamma = window_exponents(args.dir)
+    text = (
+        "Local exponents between neighbouring pressures (± one standard error):\n\n"
+        + an.to_markdown(local_exponents(per_p))
+        + f"\nθ of P(f/p) ~ (f/p)^θ, rattler-free forces of the last {N_SNAPSHOTS} snapshots, by the"
+        " fraction of the smallest forces fitted (seed: 0.44):\n\n"
+        + an.to_markdown(theta)
+        + "\nγ of P(h) ~ h^−γ, gaps of the same snapshots, by the largest gap fitted, h_max"
+        " (seed: 0.38; n_gaps: gaps in (1e-9, 1e-2]):\n\n"
+        + an.to_markdown(gamma)
+    )
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
