@@ -79,6 +79,7 @@ SEED_PREDICTIONS: Mapping[str, Prediction] = MappingProxyType(
         "collision_strain ~ p": Prediction("Δγ_c ~ p^b", -1.0, "strain between collisions inside Ω_c (Sect. 6)"),
         "theta": Prediction("P(f/p) ~ (f/p)^θ", THETA, "marginal stability"),
         "gap": Prediction("P(h) ~ h^−γ", 0.38, "marginal stability"),
+        "omega_star ~ delta_z": Prediction("ω* ~ δz^b", 1.0, "onset of the plateau of D(ω)"),
     }
 )
 

@@ -185,7 +185,6 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         if h_parts:
             other["theta"] = an.small_force_exponent(forces[p])
             other["gap"] = an.small_gap_exponent(np.concatenate(h_parts), h_max=0.01)
-    table = an.exponent_table({**fits, **other})
     openings = scan(out, "openings").collect() if (out / "openings").is_dir() else None
     st = pl.from_arrow(an.stationarity(coll, openings, by=run_keys))
     assert isinstance(st, pl.DataFrame)
@@ -196,6 +195,12 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         assert isinstance(m, pl.DataFrame)
         extra.append(m.group_by("p").agg(pl.col("f_min_inside", "h_min_inside").mean(), pl.len().alias("n_response_fields")))
     per_p = _per_pressure(fits, ts, coll, decor, spectra, extra)
+    if "omega_star" in per_p.column_names:
+        w = pl.from_arrow(per_p.select(["delta_z", "omega_star"])).drop_nulls()
+        assert isinstance(w, pl.DataFrame)
+        if w.height >= 2:
+            other["omega_star ~ delta_z"] = an.power_law_fit(w["delta_z"].to_numpy(), w["omega_star"].to_numpy())
+    table = an.exponent_table({**fits, **other})
     adir, fdir = out / "analysis", out / "figures"
     adir.mkdir(exist_ok=True)
     fdir.mkdir(exist_ok=True)

@@ -39,6 +39,7 @@ LOCAL = {
     "rms_vna ~ p": ("rms_vna", "p"),
     "decorrelation_strain ~ p": ("decorrelation_strain", "p"),
     "collision_strain ~ p": ("collision_strain", "p"),
+    "omega_star ~ delta_z": ("omega_star", "delta_z"),
 }
 F_FRACTIONS = (0.01, 0.02, 0.05, 0.1)
 H_MAX = (1e-3, 3e-3, 1e-2, 3e-2)
@@ -63,7 +64,7 @@ def local_exponents(per_p: pl.DataFrame) -> pa.Table:
                 continue
             dx, dy = math.log(b[x] / a[x]), math.log(b[y] / a[y])
             slope = dy / dx
-            # relative standard errors (0 where the table has none: the pressure, γ_d, Δγ_c)
+            # relative standard errors (0 where the table has none: p, γ_d, Δγ_c, ω*)
             rel = [(r.get(f"{c}_sem") or 0.0) / r[c] for r in (a, b) for c in (y, x)]
             err = math.sqrt(rel[0] ** 2 + rel[2] ** 2 + slope**2 * (rel[1] ** 2 + rel[3] ** 2)) / abs(dx)
             rows[name].append(f"{slope:.3f} ± {err:.3f}" if err > 0 else f"{slope:.3f}")

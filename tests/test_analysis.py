@@ -503,7 +503,7 @@ def test_seed_predictions_hold_the_design_exponents():
         "omega_c ~ p": 0.30, "omega_v ~ p": 0.30, "f_coll/p ~ omega_c": -1 / 1.44, "f_coll ~ omega_v*v_coll": 1,
         "v_coll ~ rms_vna": 1, "rms_vna ~ p": 0.5, "f_open ~ f_coll": 1, "decorrelation_strain ~ p": -1,
         "collision_strain ~ p": -1,
-        "theta": 0.44, "gap": 0.38,
+        "theta": 0.44, "gap": 0.38, "omega_star ~ delta_z": 1,
     }  # fmt: skip
     assert set(A.SEED_PREDICTIONS) == set(expected)
     for name, value in expected.items():
