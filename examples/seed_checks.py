@@ -10,6 +10,7 @@
   snapshots of the first run at each pressure (as ``reproduce`` pools them), with the gaps
   of all pairs and of the rattler-free network only. The intervals are bootstraps over the
   pooled values, which treat the snapshots as independent.
+- **The decorrelation strain in collisions**: γ_d over the strain per collision, per particle.
 """
 
 from __future__ import annotations
@@ -71,6 +72,16 @@ def local_exponents(per_p: pl.DataFrame) -> pa.Table:
     return pa.table(rows)
 
 
+def decorrelation_in_collisions(per_p: pl.DataFrame, n: int) -> pa.Table:
+    """The decorrelation strain γ_d in collisions, γ_d / (strain per collision), with the strain
+    per collision recovered from Δγ_c = (strain per collision) N / Ω_c."""
+    per = pl.col("collision_strain") * pl.col("omega_c") / n
+    return per_p.sort("p").select(
+        "p", per.alias("strain_per_collision"), "decorrelation_strain",
+        (pl.col("decorrelation_strain") / per / n).alias("decorrelation_collisions_over_n"),
+    ).to_arrow()
+
+
 def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
     """θ for several f_max fractions, γ for several h_max, at each pressure."""
     snaps = asm_rs.scan(out, "snapshots").collect()
@@ -125,9 +136,13 @@ def main() -> None:
     args = ap.parse_args()
     per_p = pl.read_parquet(args.dir / "analysis" / "per_pressure.parquet")
     theta, gamma = window_exponents(args.dir)
+    snap = asm_rs.scan(args.dir, "snapshots").select(pl.col("particle").max()).collect()
+    n = int(snap.item()) + 1
     text = (
         "Local exponents between neighbouring pressures (± one standard error):\n\n"
         + an.to_markdown(local_exponents(per_p))
+        + "\nThe decorrelation strain in collisions (per particle):\n\n"
+        + an.to_markdown(decorrelation_in_collisions(per_p, n))
         + f"\nθ of P(f/p) ~ (f/p)^θ, rattler-free forces of the last {N_SNAPSHOTS} snapshots, by the"
         " fraction of the smallest forces fitted (seed: 0.44):\n\n"
         + an.to_markdown(theta)
