@@ -11,6 +11,11 @@
   of all pairs and of the rattler-free network only. The intervals are bootstraps over the
   pooled values, which treat the snapshots as independent.
 - **The decorrelation strain in collisions**: γ_d over the strain per collision, per particle.
+- **Drift over the recorded run**: φ, 2D − z, μ and V_na in its first and last fifth, and the
+  main exponents fitted on the whole run, its last half and its last fifth (10 strain blocks
+  of each window). A stationary run gives the same numbers in each.
+- **Bucklers**: θ with the contacts of network particles that have exactly D + 1 contacts
+  left out, beside θ of all the network's contacts.
 """
 
 from __future__ import annotations
@@ -82,6 +87,50 @@ def decorrelation_in_collisions(per_p: pl.DataFrame, n: int) -> pa.Table:
     ).to_arrow()
 
 
+WINDOW_FITS = {
+    "delta_z ~ p": ("timeseries", "pressure", "delta_z"),
+    "delta_z_raw ~ p": ("timeseries", "pressure", "delta_z_raw"),
+    "omega_c ~ delta_z": ("collisions", "delta_z", "omega_c"),
+    "omega_c ~ p": ("collisions", "pressure", "omega_c"),
+    "f_coll ~ p": ("collisions", "pressure", "f_coll"),
+    "rms_vna ~ p": ("timeseries", "pressure", "rms_vna"),
+}
+FIFTH = 5
+
+
+def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
+    """First and last fifth of each run, and the main fits over the later parts of the runs."""
+    net = pl.when(pl.col("z_rattler_free") > 0).then(pl.col("delta_z"))  # null: no network
+    ts = asm_rs.scan(out, "timeseries").collect().sort("p", "strain").with_columns(
+        delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"), rms_vna=pl.col("vna2").sqrt())
+    coll = asm_rs.scan(out, "collisions").collect().sort("p", "strain").with_columns(delta_z=net)
+    rows: dict[str, list[object]] = {"p": [], "strain": []}
+    for (p,), t in ts.group_by(["p"], maintain_order=True):
+        rows["p"].append(p)
+        rows["strain"].append(float(t["strain"].max() - t["strain"].min()))
+        n = t.height // FIFTH
+        for col in ("phi", "delta_z_raw", "mu", "rms_vna"):
+            a, b = t[col].head(n).mean(), t[col].tail(n).mean()
+            rows.setdefault(col, []).append(f"{a:.4g} → {b:.4g}")
+    fits: dict[str, list[object]] = {"quantity": list(WINDOW_FITS)}
+    for label, frac in (("whole run", 1.0), ("last half", 0.5), ("last fifth", 1 / FIFTH)):
+        data = {"timeseries": _tails(ts, frac), "collisions": _tails(coll, frac)}
+        fits[label] = [
+            _interval(an.fit_vs(data[table], x, y, by="p", blocks="block").fit.to_pylist()[0])
+            for table, x, y in WINDOW_FITS.values()
+        ]
+    return pa.table(rows), pa.table(fits)
+
+
+def _tails(df: pl.DataFrame, frac: float) -> pl.DataFrame:
+    """The last ``frac`` of each pressure's rows, with 10 strain blocks each."""
+    parts = []
+    for _, part in df.group_by(["p"], maintain_order=True):
+        part = part.tail(max(1, round(frac * part.height)))
+        parts.append(part.with_columns(block=pl.Series(an.strain_blocks(part["strain"].to_numpy(), 10))))
+    return pl.concat(parts)
+
+
 def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
     """θ for several f_max fractions, γ for several h_max, at each pressure."""
     snaps = asm_rs.scan(out, "snapshots").collect()
@@ -92,7 +141,7 @@ def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
         sp, cp = snaps.filter(pl.col("p") == p), contacts.filter(pl.col("p") == p)
         seed = sp["seed"].min()
         sp, cp = sp.filter(pl.col("seed") == seed), cp.filter(pl.col("seed") == seed)
-        forces, gaps_all, gaps_net = [], [], []
+        forces, unbuckled, gaps_all, gaps_net = [], [], [], []
         for t in sorted(set(sp["strain"].to_list()), reverse=True)[:N_SNAPSHOTS]:
             s, c = sp.filter(pl.col("strain") == t).sort("particle"), cp.filter(pl.col("strain") == t)
             pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
@@ -102,6 +151,9 @@ def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
             if keep.sum() < 10:
                 continue  # no rattler-free network
             forces.append(c["force"].to_numpy()[keep])
+            # bucklers: network particles with exactly D + 1 contacts
+            buckler = np.bincount(pairs[keep].ravel(), minlength=len(pos)) == pos.shape[1] + 1
+            unbuckled.append(c["force"].to_numpy()[keep & ~(buckler[pairs[:, 0]] | buckler[pairs[:, 1]])])
             g = an.pair_gaps(pos, s["radius"].to_numpy(), float(s["box_length"][0]), float(s["lees_edwards_offset"][0]), max(H_MAX))
             h, i, k = (g.column(n).to_numpy() for n in ("gap", "i", "k"))
             gaps_all.append(h)
@@ -114,6 +166,8 @@ def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
         for frac in F_FRACTIONS:
             r = an.small_force_exponent(f, f_max_fraction=frac).to_pylist()[0]
             theta.setdefault(f"f_max_fraction={frac:g}", []).append(_interval(r))
+        r = an.small_force_exponent(np.concatenate(unbuckled), f_max_fraction=0.05).to_pylist()[0]
+        theta.setdefault("no bucklers, f_max_fraction=0.05", []).append(_interval(r))
         for label, parts in (("all", gaps_all), ("rattler-free", gaps_net)):
             h = np.concatenate(parts)
             gamma["p"].append(p)
@@ -138,9 +192,15 @@ def main() -> None:
     theta, gamma = window_exponents(args.dir)
     snap = asm_rs.scan(args.dir, "snapshots").select(pl.col("particle").max()).collect()
     n = int(snap.item()) + 1
+    dim = 3 if "z" in asm_rs.scan(args.dir, "snapshots").collect_schema().names() else 2
+    drifts, window_fits = drift(args.dir, dim)
     text = (
         "Local exponents between neighbouring pressures (± one standard error):\n\n"
         + an.to_markdown(local_exponents(per_p))
+        + "\nDrift over the recorded run, first fifth → last fifth:\n\n"
+        + an.to_markdown(drifts, digits=4)
+        + "\nThe main exponents over the later part of each run:\n\n"
+        + an.to_markdown(window_fits)
         + "\nThe decorrelation strain in collisions (per particle):\n\n"
         + an.to_markdown(decorrelation_in_collisions(per_p, n))
         + f"\nθ of P(f/p) ~ (f/p)^θ, rattler-free forces of the last {N_SNAPSHOTS} snapshots, by the"
