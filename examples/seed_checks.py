@@ -98,11 +98,11 @@ WINDOW_FITS = {
 FIFTH = 5
 
 
-def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
+def drift(out: Path, n: int, dim: int) -> tuple[pa.Table, pa.Table]:
     """First and last fifth of each run, and the main fits over the later parts of the runs."""
     net = pl.when(pl.col("z_rattler_free") > 0).then(pl.col("delta_z"))  # null: no network
     ts = asm_rs.scan(out, "timeseries").collect().sort("p", "strain").with_columns(
-        delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"), rms_vna=pl.col("vna2").sqrt())
+        delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"), rms_vna=(pl.col("vna2") / n).sqrt())  # vna2 sums |V_na|² over the particles
     coll = asm_rs.scan(out, "collisions").collect().sort("p", "strain").with_columns(delta_z=net)
     rows: dict[str, list[object]] = {"p": [], "strain": []}
     for (p,), t in ts.group_by(["p"], maintain_order=True):
@@ -193,7 +193,7 @@ def main() -> None:
     snap = asm_rs.scan(args.dir, "snapshots").select(pl.col("particle").max()).collect()
     n = int(snap.item()) + 1
     dim = 3 if "z" in asm_rs.scan(args.dir, "snapshots").collect_schema().names() else 2
-    drifts, window_fits = drift(args.dir, dim)
+    drifts, window_fits = drift(args.dir, n, dim)
     text = (
         "Local exponents between neighbouring pressures (± one standard error):\n\n"
         + an.to_markdown(local_exponents(per_p))
