@@ -11,9 +11,10 @@
   of all pairs and of the rattler-free network only. The intervals are bootstraps over the
   pooled values, which treat the snapshots as independent.
 - **The decorrelation strain in collisions**: γ_d over the strain per collision, per particle.
-- **Drift over the recorded run**: φ, 2D − z, μ and V_na in its first and last fifth, and the
-  main exponents fitted on the whole run, its last half and its last fifth (10 strain blocks
-  of each window). A stationary run gives the same numbers in each.
+- **Drift over the recorded run**: φ, 2D − z, μ (samples) and V_na (at the collisions) in
+  its first and last fifth, and the main exponents fitted on the whole run, its last half
+  and its last fifth (10 strain blocks of each window). A stationary run gives the same
+  numbers in each.
 - **Bucklers**: θ with the contacts of network particles that have exactly D + 1 contacts
   left out, beside θ of all the network's contacts.
 """
@@ -30,6 +31,7 @@ import pyarrow as pa
 
 import asm_rs
 from asm_rs import analysis as an
+from asm_rs.reproduce import N_SNAPSHOTS
 
 #: (y, x) pairs of per-pressure columns, under the exponent table's keys
 LOCAL = {
@@ -49,7 +51,6 @@ LOCAL = {
 }
 F_FRACTIONS = (0.01, 0.02, 0.05, 0.1)
 H_MAX = (1e-3, 3e-3, 1e-2, 3e-2)
-N_SNAPSHOTS = 10
 
 
 def local_exponents(per_p: pl.DataFrame) -> pa.Table:
@@ -93,24 +94,25 @@ WINDOW_FITS = {
     "omega_c ~ delta_z": ("collisions", "delta_z", "omega_c"),
     "omega_c ~ p": ("collisions", "pressure", "omega_c"),
     "f_coll ~ p": ("collisions", "pressure", "f_coll"),
-    "rms_vna ~ p": ("timeseries", "pressure", "rms_vna"),
+    "rms_vna ~ p": ("collisions", "pressure", "rms_vna"),
 }
 FIFTH = 5
 
 
-def drift(out: Path, n: int, dim: int) -> tuple[pa.Table, pa.Table]:
+def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
     """First and last fifth of each run, and the main fits over the later parts of the runs."""
     net = pl.when(pl.col("z_rattler_free") > 0).then(pl.col("delta_z"))  # null: no network
     ts = asm_rs.scan(out, "timeseries").collect().sort("p", "strain").with_columns(
-        delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"), rms_vna=(pl.col("vna2") / n).sqrt())  # vna2 sums |V_na|² over the particles
+        delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"))
     coll = asm_rs.scan(out, "collisions").collect().sort("p", "strain").with_columns(delta_z=net)
     rows: dict[str, list[object]] = {"p": [], "strain": []}
     for (p,), t in ts.group_by(["p"], maintain_order=True):
+        c = coll.filter(pl.col("p") == p)
         rows["p"].append(p)
         rows["strain"].append(float(t["strain"].max() - t["strain"].min()))
-        n = t.height // FIFTH
-        for col in ("phi", "delta_z_raw", "mu", "rms_vna"):
-            a, b = t[col].head(n).mean(), t[col].tail(n).mean()
+        for df, col in ((t, "phi"), (t, "delta_z_raw"), (t, "mu"), (c, "rms_vna")):
+            fifth = df.height // FIFTH
+            a, b = df[col].head(fifth).mean(), df[col].tail(fifth).mean()
             rows.setdefault(col, []).append(f"{a:.4g} → {b:.4g}")
     fits: dict[str, list[object]] = {"quantity": list(WINDOW_FITS)}
     for label, frac in (("whole run", 1.0), ("last half", 0.5), ("last fifth", 1 / FIFTH)):
@@ -193,7 +195,7 @@ def main() -> None:
     snap = asm_rs.scan(args.dir, "snapshots").select(pl.col("particle").max()).collect()
     n = int(snap.item()) + 1
     dim = 3 if "z" in asm_rs.scan(args.dir, "snapshots").collect_schema().names() else 2
-    drifts, window_fits = drift(args.dir, n, dim)
+    drifts, window_fits = drift(args.dir, dim)
     text = (
         "Local exponents between neighbouring pressures (± one standard error):\n\n"
         + an.to_markdown(local_exponents(per_p))

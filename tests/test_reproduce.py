@@ -1,9 +1,11 @@
 """The reproduction command in its quick mode (2D, N = 128, the seed's pressures): the sweep,
 the per-pressure table, the exponent table beside the seed's predictions, the figures."""
 
+import importlib.util
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -88,3 +90,26 @@ def test_reproduce_again_resumes_and_reanalyses(quick):
     assert res["exponents"].num_rows == len(an.SEED_PREDICTIONS)
     with pytest.raises(asm_rs.InputError, match="exactly one"):
         reproduce(None, out)
+
+
+def test_seed_checks_agree_with_the_reproduction(quick, tmp_path):
+    # examples/seed_checks.py: its whole-run fits are reproduce's, its local slopes come from
+    # the per-pressure means
+    out, _ = quick
+    spec = importlib.util.spec_from_file_location("seed_checks", Path(__file__).parents[1] / "examples" / "seed_checks.py")
+    checks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(checks)
+    ex = pl.read_csv(out / "analysis" / "exponents.csv")
+    _, fits = checks.drift(out, 2)
+    for row in fits.to_pylist():
+        whole = float(row["whole run"].split(" ")[0])
+        assert whole == pytest.approx(ex.filter(pl.col("quantity") == row["quantity"])["measured"][0], abs=6e-4), row
+    per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
+    local = checks.local_exponents(per_p).to_pylist()[0]
+    assert local["quantity"] == "delta_z ~ p"
+    slope = np.log(per_p["delta_z"][1] / per_p["delta_z"][0]) / np.log(3.0)
+    assert float(local["10-30"].split(" ")[0]) == pytest.approx(slope, abs=6e-4)
+    r = subprocess.run([sys.executable, str(Path(__file__).parents[1] / "examples" / "seed_checks.py"), str(out),
+                        "--out", str(tmp_path / "checks.md")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "| delta_z ~ p |" in (tmp_path / "checks.md").read_text()
