@@ -31,7 +31,7 @@ from . import analysis as an
 from .errors import InputError
 from .sweeps import Sweep, scan, sweep
 
-__all__ = ["QUICK", "analyse", "reproduce"]
+__all__ = ["QUICK", "analyse", "last_snapshots", "reproduce"]
 
 #: The quick mode: a 2D ladder of the seed's pressures, N = 128 (about a minute here).
 QUICK: dict[str, Any] = {
@@ -154,7 +154,7 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
         extra.append(dg)
         if dg.height >= 2:
             other["collision_strain ~ p"] = an.power_law_fit(dg["p"].to_numpy(), dg["collision_strain"].to_numpy())
-    snaps = _last_snapshots(out, run_keys, N_SNAPSHOTS)
+    snaps = last_snapshots(out)
     top = max(snaps) if snaps else None
     spectra: dict[float, np.ndarray] = {}
     forces: dict[float, np.ndarray] = {}
@@ -212,12 +212,14 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
     return {"per_pressure": per_p, "exponents": table, "fits": pa.concat_tables([f.fit.append_column("quantity", pa.array([k])) for k, f in fits.items()])}
 
 
-def _last_snapshots(out: Path, run_keys: list[str], last: int) -> dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]]:
-    """The ``last`` snapshots (particles, contacts) of the first run at each pressure, newest
-    first."""
+def last_snapshots(out: str | Path, last: int = N_SNAPSHOTS) -> dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]]:
+    """The ``last`` snapshots (particles sorted by index, contacts) of the first run at each
+    pressure of the sweep in ``out``, newest first."""
+    out = Path(out)
     if not (out / "snapshots").is_dir():
         return {}
     s = scan(out, "snapshots").collect()
+    run_keys = ["p", *[k for k in s.columns if k in ("seed", "n", "dim")]]
     c = scan(out, "snapshot_contacts").collect()
     res = {}
     for (p,), part in s.group_by(["p"], maintain_order=True):

@@ -31,7 +31,7 @@ import pyarrow as pa
 
 import asm_rs
 from asm_rs import analysis as an
-from asm_rs.reproduce import N_SNAPSHOTS
+from asm_rs.reproduce import N_SNAPSHOTS, last_snapshots
 
 #: (y, x) pairs of per-pressure columns, under the exponent table's keys
 LOCAL = {
@@ -135,17 +135,11 @@ def _tails(df: pl.DataFrame, frac: float) -> pl.DataFrame:
 
 def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
     """θ for several f_max fractions, γ for several h_max, at each pressure."""
-    snaps = asm_rs.scan(out, "snapshots").collect()
-    contacts = asm_rs.scan(out, "snapshot_contacts").collect()
     theta: dict[str, list[object]] = {"p": [], "n_forces": []}
     gamma: dict[str, list[object]] = {"p": [], "pairs": [], "n_gaps": []}
-    for p in sorted(set(snaps["p"].to_list())):
-        sp, cp = snaps.filter(pl.col("p") == p), contacts.filter(pl.col("p") == p)
-        seed = sp["seed"].min()
-        sp, cp = sp.filter(pl.col("seed") == seed), cp.filter(pl.col("seed") == seed)
+    for p, frames in sorted(last_snapshots(out).items()):
         forces, unbuckled, gaps_all, gaps_net = [], [], [], []
-        for t in sorted(set(sp["strain"].to_list()), reverse=True)[:N_SNAPSHOTS]:
-            s, c = sp.filter(pl.col("strain") == t).sort("particle"), cp.filter(pl.col("strain") == t)
+        for s, c in frames:
             pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
             pairs = c.select("i", "k").to_numpy()
             rat = an.rattlers(len(pos), pairs, pos.shape[1])
