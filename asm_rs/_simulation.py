@@ -407,6 +407,14 @@ class Simulation:
         (self_stress_pins)."""
         return dict(self._sim.stats())
 
+    def floor(self) -> dict[str, float]:
+        """The floor of a collision's cost on the current contacts, timed on this machine:
+        ``contacts``, ``nnz_factor`` (entries of the Cholesky factor of N, AMD order), and the
+        seconds of its symbolic analysis, one numeric factorisation and one pair of triangular
+        solves (``solve_pair_seconds``). Work per collision
+        (:meth:`stats`) in these units is what the benchmarks report."""
+        return dict(self._sim.floor())
+
     def __repr__(self) -> str:
         return (
             f"Simulation(dim={self.dim}, n={self.n}, ensemble={self.ensemble!r}, strain={self.strain:.6g}, "

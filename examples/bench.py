@@ -1,26 +1,34 @@
-"""Collisions per second for each solver policy, side by side on the same states, and the cost
-per unit strain against N.
+"""Collisions per second of the default engine on the recorded states, its work per collision
+against the floor, side by side with another build, and the cost per unit strain against N.
 
-    python examples/bench.py [--strain-b1 0.002] [--strain-b2 0.0002]
-                             [--scaling 256,512,1024,2048] [--skip-scaling] [--skip-policies]
+    python examples/bench.py [--baseline PYTHON] [--strain-b1 0.002] [--strain-3d 0.0001]
+                             [--strain-b2 0.00005] [--policies]
+                             [--scaling 256,512,1024,4096,16384] [--skip-scaling]
 
-B1 is 2D, N = 1024, p = 100 and B2 is 3D, N = 2048, p = 1000: preparing N = 2000 in 3D at
-p = 1000 from random takes hours on this machine, so B2 is the recorded 3D N = 256 state
-tiled 2×2×2 (contacts and forces are those of a valid state; the copies decorrelate as they
-shear). States are read from
-`rust/asm-core/benches/states/` (recorded by the throughput example; missing ones are
-prepared and recorded here, which takes long for B2; 2D states are sheared by 0.05 after
-the compression, 3D ones are recorded as compressed). Every policy shears a copy of the same
-state by the same strain, one after the other in this one process, one thread. The scaling
-part prepares (or reads) 2D states at p = 100 for each N up to --prepare-max and tiles that
-one for larger N, shears each by a strain that gives about 600 collisions, and fits cost per
-unit strain ∝ N^a.
+States (read from `rust/asm-core/benches/states/`; missing ones are prepared and recorded):
+- B1: 2D, N = 1024, p = 100 (prepared, then 0.05 strain of shear);
+- 3D N = 2000 p = 100: the recorded prepared state;
+- B2: 3D, N = 2048, p = 1000, the recorded N = 256 state tiled 2×2×2 (its copies still collide
+  nearly together over a short window, so its rate is optimistic).
+
+Every collision computes its response (the default observables). `--baseline PYTHON` runs the
+same measurement in that interpreter, whose `asm_rs` is another build (e.g. the default of an
+earlier commit, installed into its own venv), one after the other in this run, and prints the
+ratio of collisions per second. Work per collision: pairs of triangular solves (PCG
+iterations and the border's set-up included), numeric and symbolic factorisations, and trial
+steps (rejected ones included); beside them the floor, one solve pair and one numeric
+factorisation of N on the same state (`Simulation.floor`), and the time of a collision in
+solve pairs. The scaling part prepares (or reads) 2D states at p = 100 for each N up to
+--prepare-max and tiles that one for larger N, shears each by a strain that gives about 600
+collisions, and fits cost per unit strain ∝ N^a.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import subprocess
 import time
 from pathlib import Path
 
@@ -76,10 +84,11 @@ def state(dim: int, n: int, p: float, seed: int = 1) -> dict:
     return read_state(path)
 
 
-def shear(st: dict, p: float, strain: float, solver: str) -> tuple[float, int, dict]:
+def shear(st: dict, p: float, strain: float, solver: str | None = None) -> tuple[float, int, dict]:
+    kw = {} if solver is None else {"solver": solver}
     sim = asm_rs.Simulation.from_state(st["positions"], st["radii"], st["box_length"],
                                        lees_edwards_offset=st["offset"], ensemble="pressure",
-                                       pressure=p, max_compression_rate=10.0, solver=solver)
+                                       pressure=p, max_compression_rate=10.0, **kw)
     s0 = sim.stats()
     t0 = time.perf_counter()
     sim.run(strain)
@@ -88,23 +97,69 @@ def shear(st: dict, p: float, strain: float, solver: str) -> tuple[float, int, d
     return wall, s1["collisions"] - s0["collisions"], {k: s1[k] - s0[k] for k in s1}
 
 
-def policies(name: str, dim: int, n: int, p: float, strain: float, tiled_from: int = 0) -> None:
-    if tiled_from:
-        st = tile(state(dim, tiled_from, p), round((n / tiled_from) ** (1 / dim)))
-        origin = f"the recorded N={tiled_from} state tiled to N={len(st['radii'])}"
-    else:
-        st, origin = state(dim, n, p), "the recorded state"
-    print(f"{name}: D={dim} N={n} p={p:g}, {strain} strain from {origin}")
-    print(f"  {'policy':>9} {'collisions':>10} {'time [s]':>9} {'collisions/s':>12} "
-          f"{'numeric/coll':>12} {'solves/coll':>11} {'PCG it/coll':>11}")
-    base = None
+def load(spec: dict) -> dict:
+    if spec.get("tiled_from"):
+        base = state(spec["dim"], spec["tiled_from"], spec["p"])
+        return tile(base, round((spec["n"] / spec["tiled_from"]) ** (1 / spec["dim"])))
+    return state(spec["dim"], spec["n"], spec["p"])
+
+
+def measure(spec: dict) -> dict:
+    """One build's run on one state: wall time, collisions and the work counters."""
+    wall, coll, work = shear(load(spec), spec["p"], spec["strain"], spec.get("solver"))
+    return {"wall": wall, "collisions": coll, "work": work}
+
+
+def measure_with(python: str, spec: dict) -> dict:
+    out = subprocess.run([python, __file__, "--worker", json.dumps(spec)], check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def floor(spec: dict) -> dict:
+    st = load(spec)
+    sim = asm_rs.Simulation.from_state(st["positions"], st["radii"], st["box_length"],
+                                       lees_edwards_offset=st["offset"], ensemble="pressure",
+                                       pressure=spec["p"], max_compression_rate=10.0)
+    return sim.floor()
+
+
+def speed(name: str, spec: dict, baseline: str | None) -> None:
+    origin = (f"the recorded N={spec['tiled_from']} state tiled" if spec.get("tiled_from")
+              else "the recorded state")
+    print(f"{name}: D={spec['dim']} N={spec['n']} p={spec['p']:g}, {spec['strain']} strain from {origin}")
+    fl = floor(spec)
+    print(f"  floor: N_c = {fl['contacts']}, nnz(L) = {fl['nnz_factor']}, one solve pair "
+          f"{fl['solve_pair_seconds'] * 1e6:.0f} us, one numeric factorisation "
+          f"{fl['numeric_seconds'] * 1e3:.2f} ms (symbolic, AMD, {fl['symbolic_seconds'] * 1e3:.2f} ms)")
+    runs = [("this build", measure(spec))]
+    if baseline:
+        runs.append(("baseline", measure_with(baseline, spec)))
+    print(f"  {'build':>10} {'collisions':>10} {'time [s]':>9} {'coll/s':>8} "
+          f"{'solve pairs':>11} {'numeric':>8} {'symbolic':>8} {'trials':>7} {'rejected':>8} "
+          f"{'time/coll [solve pairs]':>23}")
+    for label, r in runs:
+        c, w = r["collisions"], r["work"]
+        per = lambda k: w[k] / c
+        t_coll = r["wall"] / c
+        print(f"  {label:>10} {c:>10} {r['wall']:>9.2f} {c / r['wall']:>8.1f} "
+              f"{per('solves'):>11.1f} {per('numeric_factorizations'):>8.2f} "
+              f"{per('symbolic_factorizations'):>8.2f} "
+              f"{(w['steps'] + w['rejected_steps']) / c:>7.2f} {per('rejected_steps'):>8.2f} "
+              f"{t_coll / fl['solve_pair_seconds']:>23.0f}")
+    if baseline:
+        (_, a), (_, b) = runs
+        ratio = (a["collisions"] / a["wall"]) / (b["collisions"] / b["wall"])
+        print(f"  this build / baseline: {ratio:.2f}x collisions per second")
+
+
+def policies(name: str, spec: dict) -> None:
+    print(f"{name}: every solver policy of this build")
     for solver in ("refactor", "reuse", "pcg"):
-        wall, coll, st_ = shear(st, p, strain, solver)
-        rate = coll / wall
-        base = base or rate
-        print(f"  {solver:>9} {coll:>10} {wall:>9.2f} {rate:>12.1f} "
-              f"{st_['numeric_factorizations'] / coll:>12.2f} {st_['solves'] / coll:>11.1f} "
-              f"{st_['pcg_iterations'] / coll:>11.1f}   ({rate / base:.2f}x refactor)")
+        wall, coll, w = shear(load(spec), spec["p"], spec["strain"], solver)
+        print(f"  {solver:>9} {coll:>6} collisions {wall:>7.2f} s {coll / wall:>8.1f}/s  numeric "
+              f"{w['numeric_factorizations'] / coll:.2f} symbolic {w['symbolic_factorizations'] / coll:.2f} "
+              f"solve pairs {w['solves'] / coll:.1f}")
 
 
 def scaling(ns: list[int], p: float, prepare_max: int) -> None:
@@ -125,17 +180,31 @@ def scaling(ns: list[int], p: float, prepare_max: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--baseline", metavar="PYTHON", help="interpreter of another asm_rs build to run beside")
     ap.add_argument("--strain-b1", type=float, default=0.002)
-    ap.add_argument("--strain-b2", type=float, default=0.0002)
+    ap.add_argument("--strain-3d", type=float, default=0.0001)
+    ap.add_argument("--strain-b2", type=float, default=0.00005)
+    ap.add_argument("--policies", action="store_true", help="also every solver policy of this build")
     ap.add_argument("--scaling", default="256,512,1024,4096,16384")
     ap.add_argument("--prepare-max", type=int, default=1024,
                     help="largest N prepared from random; larger ones tile this state")
     ap.add_argument("--skip-scaling", action="store_true")
-    ap.add_argument("--skip-policies", action="store_true")
+    ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if not args.skip_policies:
-        policies("B1", 2, 1024, 100.0, args.strain_b1)
-        policies("B2", 3, 2048, 1000.0, args.strain_b2, tiled_from=256)
+    if args.worker:
+        print(json.dumps(measure(json.loads(args.worker))))
+        return
+    states = {
+        "B1": dict(dim=2, n=1024, p=100.0, strain=args.strain_b1),
+        "3D N=2000 p=100": dict(dim=3, n=2000, p=100.0, strain=args.strain_3d),
+        "B2": dict(dim=3, n=2048, p=1000.0, strain=args.strain_b2, tiled_from=256),
+    }
+    if not args.skip_speed:
+        for name, spec in states.items():
+            speed(name, spec, args.baseline)
+            if args.policies:
+                policies(name, spec)
     if not args.skip_scaling:
         scaling([int(v) for v in args.scaling.split(",")], 100.0, args.prepare_max)
 

@@ -15,7 +15,7 @@ use crate::null_space::{min_norm, null_basis, orthogonal_to, NullOps};
 use crate::observe::{rattlers, Fields, Observe, PreState};
 use crate::params::{Accuracy, Ensemble};
 use crate::record::Configuration;
-use crate::solver::{Factors, NMatrix, SolveCounts, SolverPolicy, PCG_TOL};
+use crate::solver::{Factors, NMatrix, SolveCounts, SolverPolicy, Tol};
 
 /// A D-vector.
 pub type Vect<const D: usize> = SVector<f64, D>;
@@ -170,7 +170,10 @@ struct PatternOps<'a, const D: usize> {
 
 impl<const D: usize> NullOps for PatternOps<'_, D> {
     fn solve(&mut self, x: &mut [f64]) {
-        self.lin.solve(self.j, x, PCG_TOL);
+        self.lin.solve_exact(self.j, x);
+    }
+    fn probe_solve(&mut self, x: &mut [f64]) {
+        self.lin.solve(self.j, x, Tol::REL);
     }
     fn st_norm2(&self, x: &[f64]) -> f64 {
         s_transpose::<D>(self.pairs, self.normals, x, self.n).iter().map(|v| v.norm_squared()).sum()
@@ -195,6 +198,13 @@ const PROX_SHIFT: f64 = 1e-12;
 /// 1e-6 whenever λ_min > 1e-6; a nearly singular one (λ_min down to 2e-8 was seen at N = 64,
 /// p = 1e4) can be flagged too, and its response is then not fixed by N_a to 1e-6 either.
 pub const SINGULAR_RESPONSE: f64 = 1e-6;
+/// A step whose collisions are predicted linearly (no step before it to extrapolate along:
+/// the first after an event) is aimed at this fraction of the earliest predicted time.
+/// Approaching pairs mostly accelerate, so the full time overshoots and the trial is
+/// rejected; a step that ends short is accepted and lets the next one be aimed along the
+/// cubic through both its ends (2D N = 1024 p = 100: 3.04 → 2.38 trial steps per collision,
+/// 0.92 → 0.19 rejected; 3D N = 2000 p = 100: 2.26 → 1.98).
+const LINEAR_AIM: f64 = 0.9;
 /// Accepted steps in a row at the smallest step length before a run fails as stalled.
 const MAX_FLOOR_STEPS: u64 = 100_000;
 /// Proximal steps allowed per solve before the forces are declared divergent.
@@ -705,6 +715,10 @@ where
         }
         t
     }
+    /// The floor of a collision's cost on the current contacts (see [`crate::solver::Floor`]).
+    pub fn floor(&self) -> crate::solver::Floor {
+        crate::solver::floor(&self.contacts, &self.geo.normals, D, self.pos.len())
+    }
     /// Restarts the strain count and the event log (after a preparation).
     pub fn reset_log(&mut self) {
         self.strain = 0.0;
@@ -824,13 +838,13 @@ where
         let mut u: Vec<f64> = (0..m)
             .map(|x| if mask[x] { -geo.gamma[x] - kc * geo.r[x] - nc[x] } else { 0.0 })
             .collect();
-        self.lin.solve(j, &mut u, PCG_TOL);
+        self.lin.solve(j, &mut u, Tol::REL);
         let Some((target, kmax)) = pressure else {
             let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] } else { 0.0 }).collect();
             return (z, 0.0);
         };
         let rm: Vec<f64> = (0..m).map(|x| if mask[x] { geo.r[x] } else { 0.0 }).collect();
-        let w = self.lin.solve_r(j, &rm, PCG_TOL);
+        let w = self.lin.solve_r(j, &rm, Tol::REL);
         let dot = |a: &[f64]| -> f64 { (0..m).filter(|&x| mask[x]).map(|x| geo.r[x] * a[x]).sum() };
         let mut dk = (dot(&cm) + dot(&u) - target * D as f64 * volume) / dot(&w);
         let mut kappa = kc + dk;
@@ -922,43 +936,51 @@ where
         }
     }
 
-    /// $N^{-1} b$ for all the contacts `pairs` at the geometry `geo` (on a matrix of its own,
-    /// so that the trajectory does not depend on whether it is computed), by iterative
-    /// refinement on $N + \rho I$ until the residual stops decreasing. Along a null direction
-    /// of $N$ (the new contact closes a state of self-stress) the response is large, of order
-    /// $1/\rho$, not infinite.
+    /// $N^{-1} b$ for all the contacts `pairs` at the geometry `geo`, by iterative refinement
+    /// on $N + \rho I$ until the residual stops decreasing. Along a null direction of $N$ (the
+    /// new contact closes a state of self-stress) the response is large, of order $1/\rho$,
+    /// not infinite. A direct policy's factor depends on the matrix alone, so the LCP that
+    /// follows may share it; an iterative policy's state depends on its history, so it solves
+    /// on a matrix of its own, so that the trajectory does not depend on whether this is
+    /// computed.
     fn solve_refined(&mut self, pairs: &[(u32, u32)], geo: &Geometry, b: &[f64]) -> Vec<f64> {
         let m = b.len();
         let all = vec![true; m];
-        // a direct policy's factor depends on the matrix alone, so the LCP that follows may
-        // share it; an iterative policy's state depends on its history, so it solves aside
-        let (mut aside, j) = if self.lin.policy() == SolverPolicy::Pcg {
+        // each refinement needs its correction to the accuracy the loop below asks for
+        let tol = Tol::or_abs(1e-16);
+        let mut x = b.to_vec();
+        if self.lin.policy() == SolverPolicy::Pcg {
             let mut a = NMatrix::new(pairs, self.pos.len());
             a.assemble(&geo.normals, D, &all, PROX_SHIFT);
-            (Some(a), usize::MAX)
-        } else {
-            (None, self.factor(pairs, &all, geo, self.epoch))
-        };
-        let solve = |lin: &mut Factors, aside: &mut Option<NMatrix>, x: &mut [f64]| match aside {
-            Some(a) => lin.solve_aside(a, x, PCG_TOL),
-            None => lin.solve(j, x, PCG_TOL),
-        };
-        let mut x = b.to_vec();
-        solve(&mut self.lin, &mut aside, &mut x);
-        let mut r = vec![0.0; m];
+            self.lin.solve_aside(&mut a, &mut x, tol);
+            return self.refine(b, x, |lin, r, mul| match mul {
+                true => a.mul(&r.to_vec(), r),
+                false => lin.solve_aside(&mut a, r, tol),
+            });
+        }
+        let j = self.factor(pairs, &all, geo, self.epoch);
+        self.lin.solve(j, &mut x, tol);
+        self.refine(b, x, |lin, r, mul| match mul {
+            true => lin.mul(j, &r.to_vec(), r),
+            false => lin.solve(j, r, tol),
+        })
+    }
+
+    /// Iterative refinement of `x` toward $N^{-1} b$ with `op(lin, r, true)`, the product with
+    /// N in place, and `op(lin, r, false)`, an approximate inverse in place, until the
+    /// residual stops halving.
+    fn refine(&mut self, b: &[f64], mut x: Vec<f64>, mut op: impl FnMut(&mut Factors, &mut [f64], bool)) -> Vec<f64> {
         let mut last = f64::INFINITY;
         for _ in 0..MAX_PROX {
-            match &aside {
-                Some(a) => a.mul(&x, &mut r),
-                None => self.lin.mul(j, &x, &mut r),
-            }
+            let mut r = x.clone();
+            op(&mut self.lin, &mut r, true);
             r.iter_mut().zip(b).for_each(|(r, b)| *r = b - *r);
             let res = r.iter().fold(0.0f64, |a, v| a.max(v.abs()));
             if res <= 1e-15 || res > 0.5 * last {
                 break;
             }
             last = res;
-            solve(&mut self.lin, &mut aside, &mut r);
+            op(&mut self.lin, &mut r, false);
             x.iter_mut().zip(&r).for_each(|(x, d)| *x += d);
         }
         x
@@ -1145,7 +1167,7 @@ where
             if stale {
                 self.lin.solve_stale(j, &mut lam);
             } else {
-                self.lin.solve(j, &mut lam, PCG_TOL);
+                self.lin.solve(j, &mut lam, Tol::or_abs(0.1 * tol));
             }
             if dilates {
                 // Sherman–Morrison for the rank-one term r rᵀ/c
@@ -1155,7 +1177,7 @@ where
                     self.lin.solve_stale(j, &mut w);
                     w
                 } else {
-                    self.lin.solve_r(j, &rm, PCG_TOL)
+                    self.lin.solve_r(j, &rm, Tol::REL)
                 };
                 let dot = |a: &[f64]| -> f64 { (0..net.len()).filter(|&c| mask[c]).map(|c| geo.r[c] * a[c]).sum() };
                 let c = dot(&rm);
@@ -1425,7 +1447,8 @@ where
                 let x = list.binary_search_by(|e| (e.0, e.1).cmp(&(i, k))).ok()?;
                 Some((list[x].2, list[x].3, *t))
             });
-            dt = dt.min(predicted_contact(h, hd, before, crossing_level(h, eh)));
+            let t = predicted_contact(h, hd, before, crossing_level(h, eh));
+            dt = dt.min(if before.is_some() { t } else { LINEAR_AIM * t });
         }
         let dt_floor = 1e-15 * (1.0 + self.strain.abs());
         dt = dt.max(dt_floor);

@@ -21,13 +21,22 @@ pub const NULL_TOL: f64 = 1e-12;
 /// A probe $x$ has a null component when $\rho |(N + \rho I)^{-1} x| / |x|$ is above this
 /// (at most $\rho / \lambda_{min}$, ≤ 1e-4 near jamming, without one; about $1/\sqrt{m}$ with).
 const PROBE_TOL: f64 = 1e-3;
+/// A combination of states of self-stress with $|\langle r|z\rangle|$ below this times $|r|$
+/// carries no pressure (see [`orthogonal_to`]).
+const PRESSURE_FREE: f64 = 1e-6;
 /// Inverse iterations per vector before it is given up as not null.
 const MAX_ITER: usize = 6;
 
 /// What the search needs of the engine: solves with the factor, and $|S^\top x|^2$.
 pub(crate) trait NullOps {
-    /// $x \leftarrow (N + \rho I)^{-1} x$.
+    /// $x \leftarrow (N + \rho I)^{-1} x$, to round-off (inverse iteration amplifies null
+    /// directions by 1/ρ only if the other directions are solved exactly).
     fn solve(&mut self, x: &mut [f64]);
+    /// $x \leftarrow (N + \rho I)^{-1} x$ to the accuracy of the solves of the forces: enough to
+    /// tell whether a probe has a null component.
+    fn probe_solve(&mut self, x: &mut [f64]) {
+        self.solve(x)
+    }
     /// $|S^\top x|^2$ (particle space).
     fn st_norm2(&self, x: &[f64]) -> f64;
 }
@@ -124,7 +133,7 @@ pub(crate) fn null_basis(ops: &mut impl NullOps, pairs: &[(u32, u32)], mask: &[b
             break;
         }
         let mut y = x;
-        ops.solve(&mut y);
+        ops.probe_solve(&mut y);
         orthogonalise(&mut y, &basis);
         if rho * dot(&y, &y).sqrt() <= PROBE_TOL {
             break;
@@ -143,7 +152,12 @@ pub(crate) fn null_basis(ops: &mut impl NullOps, pairs: &[(u32, u32)], mask: &[b
 pub(crate) fn orthogonal_to(basis: Vec<Vec<f64>>, r: &[f64]) -> Vec<Vec<f64>> {
     let t: Vec<f64> = basis.iter().map(|z| dot(z, r)).collect();
     let tn = dot(&t, &t).sqrt();
-    if tn <= 1e-12 * dot(r, r).sqrt() {
+    // a self-stress that does not wrap the box has ⟨r|z⟩ = 0 exactly, one that does has it of
+    // the order of |r|/√m; the computed z carries an error of about NULL_TOL over the next
+    // singular value of S (1e-12 / 1e-3 seen near jamming), so the line between them is drawn
+    // far from both (1e-12 here misread a local self-stress, ⟨r|z⟩ = 2e-13 |r| exactly and
+    // 1e-12 in the engine's z, as carrying pressure, and left its part of the forces free)
+    if tn <= PRESSURE_FREE * dot(r, r).sqrt() {
         return basis;
     }
     // u = Σ t_i z_i / |t| is the direction to drop; the rest of the span stays

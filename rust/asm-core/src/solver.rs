@@ -15,6 +15,7 @@ use faer::sparse::linalg::cholesky::{
     SymbolicCholeskyRaw, SymmetricOrdering,
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::perm::PermRef;
 use faer::{Conj, MatMut, Par, Side, Spec};
 
 /// Pivots of $N$ (whose diagonal is 2) below this are treated as redundant constraints.
@@ -63,6 +64,27 @@ impl SolverPolicy {
 /// solves check the true residual afterwards and iterate on it, so this bounds the work per
 /// iteration, not the accuracy of the result.
 pub const PCG_TOL: f64 = 1e-12;
+/// Where PCG stops: once the residual (2-norm) is below `rel` times the right-hand side's or
+/// below `abs`, whichever is larger. A solve whose result only has to be accurate to a known
+/// absolute size (a correction of forces that are checked against their own tolerance) says
+/// so in `abs`, and a right-hand side already below it costs nothing.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Tol {
+    /// Relative to the right-hand side.
+    pub rel: f64,
+    /// Absolute.
+    pub abs: f64,
+}
+
+impl Tol {
+    /// [`PCG_TOL`], relative only.
+    pub const REL: Tol = Tol { rel: PCG_TOL, abs: 0.0 };
+    /// [`PCG_TOL`] relative, or `abs`.
+    pub fn or_abs(abs: f64) -> Tol {
+        Tol { rel: PCG_TOL, abs }
+    }
+}
+
 /// PCG iterations after which a solve gives up and factorises.
 pub const PCG_MAX_ITER: usize = 40;
 
@@ -77,6 +99,49 @@ pub struct SolveCounts {
     pub solves: u64,
     /// PCG iterations.
     pub pcg_iterations: u64,
+}
+
+/// The floor of a collision's cost on one contact network, measured here: the cost of one
+/// pair of triangular solves and of one numeric factorisation of $N + \rho I$ (AMD order;
+/// medians of repeats).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Floor {
+    /// Contacts (rows of N).
+    pub contacts: usize,
+    /// Stored entries of the Cholesky factor.
+    pub nnz_factor: usize,
+    /// The symbolic analysis (AMD order) [s].
+    pub symbolic_seconds: f64,
+    /// One numeric factorisation [s].
+    pub numeric_seconds: f64,
+    /// One pair of triangular solves [s].
+    pub solve_pair_seconds: f64,
+}
+
+/// [`Floor`] of the contacts `pairs` with unit normals `normals` (`d` per contact).
+pub fn floor(pairs: &[(u32, u32)], normals: &[f64], d: usize, n_particles: usize) -> Floor {
+    use std::time::Instant;
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let mut m = NMatrix::new(pairs, n_particles);
+    m.assemble(normals, d, &vec![true; pairs.len()], 1e-12);
+    let t = Instant::now();
+    m.factorize();
+    let first = t.elapsed().as_secs_f64();
+    let numeric_seconds = median((0..5).map(|_| {
+        let t = Instant::now();
+        m.factorize();
+        t.elapsed().as_secs_f64()
+    }).collect());
+    let mut b = vec![1.0; pairs.len()];
+    let solve_pair_seconds = median((0..21).map(|_| {
+        let t = Instant::now();
+        m.solve_in_place(&mut b);
+        t.elapsed().as_secs_f64()
+    }).collect());
+    Floor { contacts: pairs.len(), nnz_factor: m.nnz_factor(), symbolic_seconds: (first - numeric_seconds).max(0.0), numeric_seconds, solve_pair_seconds }
 }
 
 /// One entry of the lower triangle of $N$: `sign * n[a] . n[b]` (diagonal: `a == b`, value 2).
@@ -95,9 +160,14 @@ pub struct NMatrix {
     row_idx: Vec<usize>,
     fill: Vec<Fill>,
     values: Vec<f64>,
+    /// The unit normals (`d` per contact) the values were assembled from.
+    normals: Vec<f64>,
+    d: usize,
     shift: f64,
     active: Vec<bool>,
     symbolic: Option<SymbolicCholesky<usize>>,
+    /// Fill-reducing order of the contacts (`order[new] = old`); AMD's without one.
+    order: Option<Vec<usize>>,
     l_values: Vec<f64>,
     /// Scratch of the factorisation and solves (a lock only so that the matrix is `Sync`).
     buffer: Mutex<MemBuffer>,
@@ -105,6 +175,9 @@ pub struct NMatrix {
     factor_mask: Option<Vec<bool>>,
     /// Whether the factor is of the current values.
     current: bool,
+    /// The border of the latest factor for this matrix when it is solved aside
+    /// ([`Factors::solve_aside`]).
+    aside_border: Option<Border>,
 }
 
 impl NMatrix {
@@ -148,13 +221,17 @@ impl NMatrix {
             row_idx,
             values: vec![0.0; fill.len()],
             fill,
+            normals: Vec::new(),
+            d: 0,
             shift: 0.0,
             active: vec![false; m],
             symbolic: None,
+            order: None,
             l_values: Vec::new(),
             buffer: Mutex::new(MemBuffer::new(StackReq::empty())),
             factor_mask: None,
             current: false,
+            aside_border: None,
         }
     }
 
@@ -231,6 +308,9 @@ impl NMatrix {
     pub fn assemble(&mut self, normals: &[f64], d: usize, mask: &[bool], shift: f64) {
         self.current = false;
         self.shift = shift;
+        self.normals.clear();
+        self.normals.extend_from_slice(normals);
+        self.d = d;
         self.active.clear();
         self.active.extend_from_slice(mask);
         for (v, f) in self.values.iter_mut().zip(&self.fill) {
@@ -242,6 +322,27 @@ impl NMatrix {
             let dot: f64 = (0..d).map(|x| normals[a + x] * normals[b + x]).sum();
             *v = if f.a == f.b { 2.0 * dot + shift } else { f.sign * dot };
         }
+    }
+
+    /// Sets the fill-reducing order of the contacts (`order[new] = old`, a permutation of
+    /// `0..dim()`), or AMD's with `None`; the next factorisation analyses the pattern anew.
+    pub fn set_order(&mut self, order: Option<Vec<usize>>) {
+        self.order = order;
+        self.forget_symbolic();
+    }
+
+    /// The order of the contacts of the last symbolic analysis (`order[new] = old`), if any.
+    pub fn analysed_order(&self) -> Option<Vec<usize>> {
+        if let Some(o) = &self.order {
+            return Some(o.clone());
+        }
+        let perm = self.symbolic.as_ref()?.perm()?;
+        Some(perm.arrays().0.to_vec())
+    }
+
+    /// Whether the pattern has been analysed.
+    pub fn is_analysed(&self) -> bool {
+        self.symbolic.is_some()
     }
 
     /// Forgets the symbolic analysis (the next factorisation redoes it).
@@ -265,13 +366,17 @@ impl NMatrix {
         let m = self.pairs.len();
         let mut analysed = false;
         if self.symbolic.is_none() && m > 0 {
-            let sym = factorize_symbolic_cholesky(
-                self.pattern(),
-                Side::Lower,
-                SymmetricOrdering::Amd,
-                CholeskySymbolicParams::default(),
-            )
-            .expect("symbolic Cholesky of the contact matrix");
+            let inverse = self.order.as_ref().map(|o| {
+                let mut inv = vec![0usize; m];
+                o.iter().enumerate().for_each(|(new, &old)| inv[old] = new);
+                inv
+            });
+            let ordering = match (&self.order, &inverse) {
+                (Some(o), Some(inv)) => SymmetricOrdering::Custom(PermRef::new_checked(o, inv, m)),
+                _ => SymmetricOrdering::Amd,
+            };
+            let sym = factorize_symbolic_cholesky(self.pattern(), Side::Lower, ordering, CholeskySymbolicParams::default())
+                .expect("symbolic Cholesky of the contact matrix");
             let req = sym
                 .factorize_numeric_llt_scratch::<f64>(Par::Seq, Spec::<LltParams, f64>::default())
                 .or(sym.solve_in_place_scratch::<f64>(1, Par::Seq));
@@ -327,6 +432,21 @@ impl NMatrix {
         );
     }
 
+    /// Solves in place for the `k` right-hand sides of `b` (column-major, `dim()` each).
+    pub fn solve_many_in_place(&self, b: &mut [f64], k: usize) {
+        let m = self.pairs.len();
+        if m == 0 {
+            return;
+        }
+        let sym = self.symbolic.as_ref().unwrap();
+        LltRef::new(sym, &self.l_values).solve_in_place_with_conj(
+            Conj::No,
+            MatMut::from_column_major_slice_mut(b, m, k),
+            Par::Seq,
+            MemStack::new(&mut self.buffer.lock().unwrap()),
+        );
+    }
+
     /// $y = N x$ with the current values, without the shift (masked contacts: $y_c = x_c$).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
         y.iter_mut().for_each(|v| *v = 0.0);
@@ -349,13 +469,239 @@ impl NMatrix {
     }
 }
 
+/// Contacts beyond which a factor is not bordered (see [`Border`]): each costs one solve to
+/// set up and a dot product per application.
+const BORDER_MAX: usize = 24;
+/// Largest $\langle t|F^{-1}|t\rangle$ of a removed contact, and largest ratio of a new
+/// contact's diagonal to its Schur pivot, for which the factor is bordered: beyond, the
+/// correction is near a state of self-stress and would carry its 1/ρ round-off.
+const SCHUR_LIMIT: f64 = 1e6;
+
+/// The factor of one contact network made into an exact preconditioner of another, up to the
+/// positions it was computed at (DESIGN §4, Woodbury updates). Contacts that the factor has
+/// and the matrix lacks (opened since) are eliminated through their columns of the inverse
+/// (a Schur complement of the factor's inverse); contacts the matrix has beyond the factor
+/// (new since) border it with their rows of the matrix at set-up and the Schur complement
+/// $C - B^\top F^{-1} B$. A collision or an opening then costs CG no more iterations than a
+/// step of the positions, and the factor lasts until the positions have moved on.
+struct Border {
+    /// The factor (its stamp), and the pattern and active contacts of the matrix it was
+    /// built for (indices below are into that pattern).
+    stamp: u64,
+    pairs: Vec<(u32, u32)>,
+    active: Vec<bool>,
+    /// Whether the set-up succeeded (otherwise new contacts get their diagonal and opened
+    /// ones a zero right-hand side).
+    ok: bool,
+    /// Contacts of the factor that the matrix lacks (indices in the factor), $F^{-1} e_t$
+    /// for each, and the Cholesky factor of $G = E_R^\top F^{-1} E_R$ (row-major).
+    removed: Vec<usize>,
+    zr: Vec<Vec<f64>>,
+    g: Vec<f64>,
+    /// Contacts of the matrix beyond the factor (indices in the matrix), their couplings
+    /// to the covered contacts (index in the factor, value), $Y = F_{II}^{-1} B$ in the
+    /// factor's space, and the Cholesky factor of $S = C - B^\top Y$ (row-major).
+    new: Vec<usize>,
+    rows: Vec<Vec<(usize, f64)>>,
+    y: Vec<Vec<f64>>,
+    s: Vec<f64>,
+    /// The solves with the factor so far, kept for the next set-up on the same factor.
+    columns: Columns,
+}
+
+/// Solves with one factor for [`Border`]: $F^{-1} e_t$ of removed contacts t, and
+/// $F^{-1} B_w$ of new contacts w with the rows $B_w$ they were computed for.
+#[derive(Default)]
+struct Columns {
+    removed: Vec<(usize, Vec<f64>)>,
+    new: Vec<((u32, u32), Vec<(usize, f64)>, Vec<f64>)>,
+}
+
+/// In-place Cholesky factor (lower, row-major) of the n × n SPD matrix `a`; false if a
+/// pivot is not positive.
+fn dense_cholesky(a: &mut [f64], n: usize) -> bool {
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for k in 0..j {
+            d -= a[j * n + k] * a[j * n + k];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut v = a[i * n + j];
+            for k in 0..j {
+                v -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = v / d;
+        }
+    }
+    true
+}
+
+/// Solves $L L^\top x = b$ in place with the factor of [`dense_cholesky`].
+fn dense_cholesky_solve(l: &[f64], n: usize, b: &mut [f64]) {
+    for i in 0..n {
+        let mut v = b[i];
+        for k in 0..i {
+            v -= l[i * n + k] * b[k];
+        }
+        b[i] = v / l[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut v = b[i];
+        for k in i + 1..n {
+            v -= l[k * n + i] * b[k];
+        }
+        b[i] = v / l[i * n + i];
+    }
+}
+
+impl Border {
+    fn matches(&self, a: &NMatrix, stamp: u64) -> bool {
+        self.stamp == stamp && self.active == a.active && self.pairs == a.pairs
+    }
+
+    /// The corrections of factor `p` (stamp `stamp`) for matrix `a` (`map[c]`: contact c's
+    /// index in `p`, or `usize::MAX`), reusing the solves of `prev` where it is of the same
+    /// factor.
+    fn new(a: &NMatrix, p: &NMatrix, map: &[usize], stamp: u64, prev: Option<Border>, counts: &mut SolveCounts) -> Border {
+        let pmask = p.factor_mask.as_deref().unwrap_or(&[]);
+        let covered = |c: usize| map[c] != usize::MAX && pmask[map[c]];
+        let mut hit = vec![false; p.dim()];
+        let mut new = Vec::new();
+        for c in (0..a.dim()).filter(|&c| a.active[c]) {
+            if covered(c) {
+                hit[map[c]] = true;
+            } else {
+                new.push(c);
+            }
+        }
+        let removed: Vec<usize> = (0..p.dim()).filter(|&t| pmask[t] && !hit[t]).collect();
+        let columns = prev.filter(|b| b.stamp == stamp).map_or_else(Columns::default, |b| b.columns);
+        let mut b = Border { stamp, pairs: a.pairs.clone(), active: a.active.clone(), ok: false, removed, zr: Vec::new(), g: Vec::new(), new, rows: Vec::new(), y: Vec::new(), s: Vec::new(), columns };
+        let (nr, nw) = (b.removed.len(), b.new.len());
+        if nr + nw == 0 {
+            b.ok = true;
+            return b;
+        }
+        if nr + nw > BORDER_MAX {
+            return b;
+        }
+        for &t in &b.removed {
+            let z = match b.columns.removed.iter().find(|x| x.0 == t) {
+                Some(x) => x.1.clone(),
+                None => {
+                    let mut z = vec![0.0; p.dim()];
+                    z[t] = 1.0;
+                    p.solve_in_place(&mut z);
+                    counts.solves += 1;
+                    b.columns.removed.push((t, z.clone()));
+                    z
+                }
+            };
+            b.zr.push(z);
+        }
+        b.g = (0..nr * nr).map(|x| b.zr[x / nr][b.removed[x % nr]]).collect();
+        // near a state of self-stress through a removed contact (G ~ 1/ρ) the elimination
+        // cancels catastrophically: the factor is then used without it
+        if (0..nr).any(|t| !(b.g[t * nr + t] < SCHUR_LIMIT)) || !dense_cholesky(&mut b.g, nr) {
+            return b;
+        }
+        // the border's rows, at the values of their first set-up on this factor: couplings to
+        // covered contacts, and among the new ones at the current values
+        let mut slot = vec![usize::MAX; a.dim()];
+        for (w, &c) in b.new.iter().enumerate() {
+            slot[c] = w;
+        }
+        let mut cmat = vec![0.0; nw * nw];
+        let mut rows = vec![Vec::new(); nw];
+        for (w, &c) in b.new.iter().enumerate() {
+            cmat[w * nw + w] = a.diag(c);
+        }
+        for (j, col) in a.col_ptr.windows(2).enumerate() {
+            for e in col[0] + 1..col[1] {
+                let i = a.row_idx[e];
+                if !(a.active[i] && a.active[j]) || (slot[i] == usize::MAX && slot[j] == usize::MAX) {
+                    continue;
+                }
+                let v = a.values[e];
+                match (slot[i], slot[j]) {
+                    (wi, wj) if wi != usize::MAX && wj != usize::MAX => {
+                        cmat[wi * nw + wj] = v;
+                        cmat[wj * nw + wi] = v;
+                    }
+                    (wi, _) if wi != usize::MAX => rows[wi].push((map[j], v)),
+                    (_, wj) => rows[wj].push((map[i], v)),
+                }
+            }
+        }
+        for (w, row) in rows.into_iter().enumerate() {
+            let pair = a.pairs[b.new[w]];
+            let (row, mut y) = match b.columns.new.iter().find(|x| x.0 == pair) {
+                Some(x) => (x.1.clone(), x.2.clone()),
+                None => {
+                    let mut y = vec![0.0; p.dim()];
+                    for &(t, v) in &row {
+                        y[t] = v;
+                    }
+                    p.solve_in_place(&mut y);
+                    counts.solves += 1;
+                    b.columns.new.push((pair, row.clone(), y.clone()));
+                    (row, y)
+                }
+            };
+            // F^{-1} [B; 0] on the covered contacts: the couplings to removed ones taken out
+            let row: Vec<(usize, f64)> = row.into_iter().filter(|&(t, _)| pmask[t] && hit[t]).collect();
+            for (t, z) in b.removed.iter().zip(&b.zr) {
+                if let Some(&(_, v)) = b.columns.new.iter().find(|x| x.0 == pair).and_then(|x| x.1.iter().find(|e| e.0 == *t)) {
+                    y.iter_mut().zip(z).for_each(|(y, z)| *y -= v * z);
+                }
+            }
+            b.eliminate(&mut y);
+            b.rows.push(row);
+            b.y.push(y);
+        }
+        b.s = cmat;
+        for w in 0..nw {
+            for w2 in 0..nw {
+                b.s[w * nw + w2] -= b.rows[w].iter().map(|&(t, v)| v * b.y[w2][t]).sum::<f64>();
+            }
+        }
+        // a new contact that closes a state of self-stress (S ~ ρ) is not bordered either
+        let diag: Vec<f64> = (0..nw).map(|w| b.s[w * nw + w]).collect();
+        b.ok = dense_cholesky(&mut b.s, nw) && (0..nw).all(|w| b.s[w * nw + w].powi(2) > diag[w] / SCHUR_LIMIT);
+        b
+    }
+
+    /// $x \leftarrow x - Z_R G^{-1} x_R$: from $F^{-1}[r; 0]$ to the inverse of the factor's
+    /// matrix without the removed contacts.
+    fn eliminate(&self, x: &mut [f64]) {
+        let nr = self.removed.len();
+        if nr == 0 {
+            return;
+        }
+        let mut g: Vec<f64> = self.removed.iter().map(|&t| x[t]).collect();
+        dense_cholesky_solve(&self.g, nr, &mut g);
+        for (z, gv) in self.zr.iter().zip(&g) {
+            x.iter_mut().zip(z).for_each(|(x, z)| *x -= gv * z);
+        }
+        for &t in &self.removed {
+            x[t] = 0.0;
+        }
+    }
+}
+
 /// Preconditioned conjugate gradients on the current values of `a` (shifted, active rows),
-/// with the factor of `p` as preconditioner: $P^{-1}$ on the contacts that `p` factorised
-/// active (`map[c]` is contact c's index in `p`, or `usize::MAX`), the diagonal elsewhere.
-/// Starts from `x0` (zero without it). Replaces `b` by the solution and returns the
-/// iterations, or leaves it and returns `None` when the residual does not fall below
-/// `tol |b|` in [`PCG_MAX_ITER`] iterations.
-fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], x0: Option<&[f64]>, tol: f64, counts: &mut SolveCounts) -> Option<usize> {
+/// with the factor of `p` (stamp `stamp`) as preconditioner, bordered for the contacts that
+/// differ (see [`Border`], kept in `border` while the factor and the active contacts stay);
+/// `map[c]` is contact c's index in `p`, or `usize::MAX`. Starts from `x0` (zero without it).
+/// Replaces `b` by the solution and returns the iterations, or leaves it and returns `None`
+/// when the residual does not fall below `tol |b|` in [`PCG_MAX_ITER`] iterations.
+#[allow(clippy::too_many_arguments)]
+fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, b: &mut [f64], x0: Option<&[f64]>, tol: Tol, counts: &mut SolveCounts) -> Option<usize> {
     let m = a.dim();
     let pmask = p.factor_mask.as_ref()?;
     let act: Vec<usize> = (0..m).filter(|&c| a.active[c]).collect();
@@ -364,7 +710,17 @@ fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], x0: Option<&[f64]
     if bn == 0.0 {
         return Some(0);
     }
+    if x0.is_none() && bn <= tol.abs {
+        act.iter().for_each(|&c| b[c] = 0.0);
+        return Some(0);
+    }
+    let stop = (tol.rel * bn).max(tol.abs);
+    if !border.as_ref().is_some_and(|x| x.matches(a, stamp)) {
+        *border = Some(Border::new(a, p, map, stamp, border.take(), counts));
+    }
+    let bd = border.as_ref().unwrap();
     let mut work = vec![0.0; p.dim()];
+    let mut xw = vec![0.0; bd.new.len()];
     let mut precond = |r: &[f64], z: &mut [f64], counts: &mut SolveCounts| {
         work.iter_mut().for_each(|w| *w = 0.0);
         for &c in &act {
@@ -375,9 +731,25 @@ fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], x0: Option<&[f64]
         }
         p.solve_in_place(&mut work);
         counts.solves += 1;
+        if bd.ok {
+            bd.eliminate(&mut work);
+            let nw = bd.new.len();
+            for (w, &c) in bd.new.iter().enumerate() {
+                xw[w] = r[c] - bd.rows[w].iter().map(|&(t, v)| v * work[t]).sum::<f64>();
+            }
+            dense_cholesky_solve(&bd.s, nw, &mut xw);
+            for (y, xv) in bd.y.iter().zip(&xw) {
+                work.iter_mut().zip(y).for_each(|(x, y)| *x -= xv * y);
+            }
+        }
         for &c in &act {
             let t = map[c];
             z[c] = if t != usize::MAX && pmask[t] { work[t] } else { r[c] / a.diag(c) };
+        }
+        if bd.ok {
+            for (w, &c) in bd.new.iter().enumerate() {
+                z[c] = xw[w];
+            }
         }
     };
     let mut x = vec![0.0; m];
@@ -392,7 +764,7 @@ fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], x0: Option<&[f64]
         for &c in &act {
             r[c] -= q[c] + a.shift * x[c];
         }
-        if dot(&r, &r).sqrt() <= tol * bn {
+        if dot(&r, &r).sqrt() <= stop {
             b.copy_from_slice(&x);
             return Some(0);
         }
@@ -415,7 +787,7 @@ fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], x0: Option<&[f64]
             x[c] += alpha * d[c];
             r[c] -= alpha * q[c];
         }
-        if dot(&r, &r).sqrt() <= tol * bn {
+        if dot(&r, &r).sqrt() <= stop {
             b.copy_from_slice(&x);
             return Some(it);
         }
@@ -428,6 +800,17 @@ fn pcg(a: &NMatrix, p: &NMatrix, map: &[usize], b: &mut [f64], x0: Option<&[f64]
         }
     }
     None
+}
+
+/// The order of the contacts `pairs` that follows `order` of the pattern `other` (both
+/// sorted): shared contacts keep their relative order, new ones come last.
+fn inherit_order(order: &[usize], other: &[(u32, u32)], pairs: &[(u32, u32)]) -> Vec<usize> {
+    let to_new = index_map(other, pairs);
+    let mut out: Vec<usize> = order.iter().map(|&t| to_new[t]).filter(|&c| c != usize::MAX).collect();
+    let mut seen = vec![false; pairs.len()];
+    out.iter().for_each(|&c| seen[c] = true);
+    out.extend((0..pairs.len()).filter(|&c| !seen[c]));
+    out
 }
 
 /// Index of each of `pairs` in the sorted `other`, or `usize::MAX`.
@@ -456,7 +839,18 @@ struct Entry {
     /// it is of the current values.
     w: Vec<f64>,
     w_current: bool,
+    /// Contacts put at the end of an inherited order since the last fresh order.
+    appended: usize,
 }
+
+/// Contacts beyond a factor's pattern (new since its symbolic analysis) up to which `Pcg`
+/// refactorises that pattern at the current positions and borders them (see [`Border`]),
+/// instead of analysing the current pattern: a symbolic analysis costs about as much as
+/// this many solves.
+const REANALYSE_AFTER: usize = 8;
+/// An inherited order (new contacts at its end) is replaced by a fresh AMD order once the
+/// contacts appended reach this fraction of the pattern.
+const REORDER_FRACTION: f64 = 1.0 / 32.0;
 
 /// Number of contact patterns kept.
 const CACHE: usize = 4;
@@ -472,6 +866,8 @@ pub struct Factors {
     /// served.
     since_flops: f64,
     since_solves: u64,
+    /// The latest factor's corrections for the last matrix it preconditioned.
+    border: Option<Border>,
     /// Work done so far.
     pub counts: SolveCounts,
 }
@@ -479,7 +875,7 @@ pub struct Factors {
 impl Factors {
     /// No patterns yet.
     pub fn new(policy: SolverPolicy) -> Self {
-        Factors { policy, entries: Vec::new(), stamp: 0, since_flops: 0.0, since_solves: 0, counts: SolveCounts::default() }
+        Factors { policy, entries: Vec::new(), stamp: 0, since_flops: 0.0, since_solves: 0, border: None, counts: SolveCounts::default() }
     }
 
     /// The policy.
@@ -490,6 +886,7 @@ impl Factors {
     /// Drops every pattern and factor (the counters stay).
     pub fn clear(&mut self) {
         self.entries.clear();
+        self.border = None;
     }
 
     /// The matrix $N + \rho I$ of the pattern `pairs` with contacts `mask` active, at the
@@ -503,10 +900,14 @@ impl Factors {
                     self.entries.clear();
                 }
                 if self.entries.len() == CACHE {
-                    self.entries.remove(0);
+                    // the oldest pattern, unless it holds the latest factor
+                    let keep = self.latest();
+                    let drop = (0..CACHE).find(|&k| Some(k) != keep).unwrap_or(0);
+                    self.entries.remove(drop);
+                    self.border = None;
                 }
                 let m = NMatrix::new(pairs, n_particles);
-                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: Vec::new(), w_current: false });
+                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: Vec::new(), w_current: false, appended: 0 });
                 self.entries.len() - 1
             }
         };
@@ -541,27 +942,39 @@ impl Factors {
 
     /// Solves $(N + \rho I) x = b$ in place for matrix `j` (b zero on masked contacts), to
     /// the relative residual `tol` when the policy iterates.
-    pub fn solve(&mut self, j: usize, b: &mut [f64], tol: f64) {
+    pub fn solve(&mut self, j: usize, b: &mut [f64], tol: Tol) {
         self.solve_from(j, b, None, tol)
     }
 
     /// [`Factors::solve`], iterating from the guess `x0` when the policy iterates.
-    fn solve_from(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: f64) {
+    fn solve_from(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) {
         if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() {
             if let Some(k) = self.latest() {
                 let (a, p) = (&self.entries[j].m, &self.entries[k].m);
                 let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
-                if let Some(it) = pcg(a, p, &map, b, x0, tol, &mut self.counts) {
+                let before = self.counts;
+                if let Some(it) = pcg(a, p, self.entries[k].stamp, &map, &mut self.border, b, x0, tol, &mut self.counts) {
                     // refactorise once this solve cost more than the average solve since the
-                    // last factorisation, that factorisation included (a restart rule that
-                    // minimises the mean cost while the iterations grow with the staleness)
+                    // last factorisation, that factorisation and the border's set-up solves
+                    // included (a restart rule that minimises the mean cost while the
+                    // iterations grow with the staleness)
                     let cost = it as f64 * p.iteration_flops();
+                    self.since_flops += self.setup_flops(before, p.iteration_flops());
                     self.since_flops += cost;
                     self.since_solves += 1;
                     if cost * self.since_solves as f64 > self.since_flops {
-                        self.factorize(j);
+                        self.refresh(j);
                     }
                     return;
+                }
+                // not converged: a fresh factor, then PCG once more if it is not of `j` itself
+                if self.refresh(j) {
+                    let k = self.latest().unwrap();
+                    let (a, p) = (&self.entries[j].m, &self.entries[k].m);
+                    let map = index_map(a.pairs(), p.pairs());
+                    if pcg(a, p, self.entries[k].stamp, &map, &mut self.border, b, x0, tol, &mut self.counts).is_some() {
+                        return;
+                    }
                 }
             }
         }
@@ -572,15 +985,84 @@ impl Factors {
         self.counts.solves += 1;
     }
 
+    /// A factor of the current values of matrix `j` for `Pcg`. If `j`'s pattern has not been
+    /// analysed and it has at most [`REANALYSE_AFTER`] active contacts beyond the pattern of
+    /// the latest factor, that pattern is refactorised at `j`'s values (its contacts that `j`
+    /// lacks masked) and the rest is bordered: no symbolic analysis, and the return is true.
+    /// Otherwise `j` is factorised, analysed if it must be with the latest factor's order
+    /// inherited (new contacts at its end: no ordering, only the elimination tree) or a fresh
+    /// AMD order.
+    fn refresh(&mut self, j: usize) -> bool {
+        let base = self.latest().filter(|&k| k != j && !self.entries[j].m.is_analysed() && self.entries[k].m.is_analysed());
+        if let Some(k) = base {
+            let (a, p) = (&self.entries[j].m, &self.entries[k].m);
+            let map = index_map(p.pairs(), a.pairs());
+            let covered = map.iter().filter(|&&c| c != usize::MAX && a.active[c]).count();
+            let beyond = a.active.iter().filter(|&&x| x).count() - covered;
+            if beyond <= REANALYSE_AFTER {
+                let d = a.d;
+                let mut normals = vec![0.0; p.dim() * d];
+                let mask: Vec<bool> = map.iter().map(|&c| c != usize::MAX && a.active[c]).collect();
+                for (t, &c) in map.iter().enumerate().filter(|&(t, _)| mask[t]) {
+                    normals[t * d..t * d + d].copy_from_slice(&a.normals[c * d..c * d + d]);
+                }
+                let shift = a.shift;
+                let e = &mut self.entries[k];
+                e.m.assemble(&normals, d, &mask, shift);
+                e.epoch = u64::MAX;
+                e.mask = mask;
+                e.w_current = false;
+                self.factorize(k);
+                return true;
+            }
+            let order = p.analysed_order().map(|o| inherit_order(&o, p.pairs(), a.pairs()));
+            let appended = self.entries[k].appended + beyond;
+            let e = &mut self.entries[j];
+            match order {
+                Some(o) if (appended as f64) < REORDER_FRACTION * e.m.dim() as f64 => {
+                    e.m.set_order(Some(o));
+                    e.appended = appended;
+                }
+                _ => {
+                    e.m.set_order(None);
+                    e.appended = 0;
+                }
+            }
+        }
+        self.factorize(j);
+        false
+    }
+
+    /// Solves in place with a factor of the current values of matrix `j` (factorised first if
+    /// it is not), whatever the policy.
+    pub fn solve_exact(&mut self, j: usize, b: &mut [f64]) {
+        if !self.entries[j].m.is_factored() {
+            self.factorize(j);
+        }
+        self.entries[j].m.solve_in_place(b);
+        self.counts.solves += 1;
+    }
+
+    /// Flops of the border's set-up solves since the counts `before` (the solves that were
+    /// not PCG iterations), in units of `iteration` flops each.
+    fn setup_flops(&self, before: SolveCounts, iteration: f64) -> f64 {
+        let setup = (self.counts.solves - before.solves) - (self.counts.pcg_iterations - before.pcg_iterations);
+        setup as f64 * iteration
+    }
+
     /// Solves in place with a matrix `a` kept outside the cache (assembled by the caller), by
     /// the policy, without changing which factors are kept or when they are refreshed: the
     /// trajectory does not depend on whether this solve was made.
-    pub fn solve_aside(&mut self, a: &mut NMatrix, b: &mut [f64], tol: f64) {
+    pub fn solve_aside(&mut self, a: &mut NMatrix, b: &mut [f64], tol: Tol) {
         if self.policy == SolverPolicy::Pcg && !a.is_factored() {
             if let Some(k) = self.latest() {
                 let p = &self.entries[k].m;
                 let map = index_map(a.pairs(), p.pairs());
-                if pcg(a, p, &map, b, None, tol, &mut self.counts).is_some() {
+                // its own border, so that the next solves set theirs up as they would without
+                let mut border = a.aside_border.take();
+                let ok = pcg(a, p, self.entries[k].stamp, &map, &mut border, b, None, tol, &mut self.counts).is_some();
+                a.aside_border = border;
+                if ok {
                     return;
                 }
             }
@@ -618,7 +1100,7 @@ impl Factors {
 
     /// $(N + \rho I)^{-1} r$ for matrix `j`, computed once per assembly.
     /// An iterative policy starts from the last one of this pattern (at nearby positions).
-    pub fn solve_r(&mut self, j: usize, r: &[f64], tol: f64) -> Vec<f64> {
+    pub fn solve_r(&mut self, j: usize, r: &[f64], tol: Tol) -> Vec<f64> {
         if !self.entries[j].w_current {
             let mut w = r.to_vec();
             let last = std::mem::take(&mut self.entries[j].w);
@@ -678,6 +1160,48 @@ mod tests {
         n.mul(&x, &mut y);
         for a in 0..pairs.len() {
             assert!((y[a] - b[a]).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn border_makes_a_factor_exact_for_changed_contacts() {
+        // a factor of one network preconditions another with one contact opened and one new:
+        // at the same positions the bordered factor is the other's exact inverse, so PCG
+        // converges in one iteration, to the dense solution
+        let pairs = vec![(0, 1), (0, 3), (0, 5), (1, 2), (1, 4), (1, 5), (2, 3), (2, 5), (3, 4), (4, 5)];
+        let normal = |c: usize| {
+            let t = 1.3 * c as f64 + 0.2;
+            [t.cos(), t.sin()]
+        };
+        let normals: Vec<f64> = (0..pairs.len()).flat_map(normal).collect();
+        let mut p = NMatrix::new(&pairs, 6);
+        p.factor(&normals, 2, &vec![true; pairs.len()], 1e-12);
+        let mut other = pairs.clone();
+        other.push((2, 4));
+        other.sort();
+        let normals_a: Vec<f64> = other
+            .iter()
+            .flat_map(|q| pairs.iter().position(|x| x == q).map_or([0.6, 0.8], normal))
+            .collect();
+        let mask: Vec<bool> = other.iter().map(|&q| q != (1, 4)).collect();
+        let mut a = NMatrix::new(&other, 6);
+        a.assemble(&normals_a, 2, &mask, 1e-12);
+        let map = index_map(a.pairs(), p.pairs());
+        let b0: Vec<f64> = (0..other.len()).map(|c| if mask[c] { 1.0 + c as f64 } else { 0.0 }).collect();
+        let mut b = b0.clone();
+        let (mut border, mut counts) = (None, SolveCounts::default());
+        let it = pcg(&a, &p, 1, &map, &mut border, &mut b, None, Tol::REL, &mut counts).unwrap();
+        assert_eq!(it, 1, "bordered factor not exact");
+        let bd = border.as_ref().unwrap();
+        assert!(bd.ok && bd.removed.len() == 1 && bd.new.len() == 1, "ok {} removed {:?} new {:?}", bd.ok, bd.removed, bd.new);
+        // against the dense matrix of the active contacts (shifted)
+        let act: Vec<usize> = (0..other.len()).filter(|&c| mask[c]).collect();
+        let sub: Vec<(u32, u32)> = act.iter().map(|&c| other[c]).collect();
+        let subn: Vec<f64> = act.iter().flat_map(|&c| normals_a[2 * c..2 * c + 2].to_vec()).collect();
+        let dense = dense_n(&sub, &subn, 2, 6);
+        for (r, &c) in act.iter().enumerate() {
+            let y: f64 = act.iter().enumerate().map(|(k, &c2)| (dense[r][k] + if r == k { 1e-12 } else { 0.0 }) * b[c2]).sum();
+            assert!((y - b0[c]).abs() < 1e-10 * b0[c].abs(), "row {c}: {y} vs {}", b0[c]);
         }
     }
 

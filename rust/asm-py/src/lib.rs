@@ -52,6 +52,7 @@ trait AnySim: Send + Sync {
     fn events(&self) -> &[Event];
     fn take_events(&mut self) -> Vec<Event>;
     fn stats(&self) -> Stats;
+    fn floor(&self) -> asm_core::solver::Floor;
     fn run_to(&mut self, target: f64) -> asm_core::Result<()>;
     fn observe(&self) -> Observe;
     fn set_observe(&mut self, o: Observe);
@@ -135,6 +136,9 @@ where
     }
     fn stats(&self) -> Stats {
         Simulation::stats(self)
+    }
+    fn floor(&self) -> asm_core::solver::Floor {
+        Simulation::floor(self)
     }
     fn run_to(&mut self, target: f64) -> asm_core::Result<()> {
         Simulation::run_to(self, target)
@@ -622,6 +626,17 @@ impl PySimulation {
     /// Work counters as a dict.
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         stats_dict(py, self.inner.stats())
+    }
+    /// The floor of a collision's cost on the current contacts, timed here (seconds).
+    fn floor<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let f = self.inner.floor();
+        let d = PyDict::new(py);
+        d.set_item("contacts", f.contacts)?;
+        d.set_item("nnz_factor", f.nnz_factor)?;
+        d.set_item("symbolic_seconds", f.symbolic_seconds)?;
+        d.set_item("numeric_seconds", f.numeric_seconds)?;
+        d.set_item("solve_pair_seconds", f.solve_pair_seconds)?;
+        Ok(d)
     }
 }
 
