@@ -409,9 +409,10 @@ class Simulation:
 
     def floor(self) -> dict[str, float]:
         """The floor of a collision's cost on the current contacts, timed on this machine:
-        ``contacts``, ``nnz_factor`` (entries of the Cholesky factor of N, AMD order), and the
-        seconds of its symbolic analysis, one numeric factorisation and one pair of triangular
-        solves (``solve_pair_seconds``). Work per collision
+        ``contacts``, ``nnz_factor`` (entries of the Cholesky factor of N in the
+        nested-dissection order of the default solver), and the seconds of that order, the
+        symbolic analysis, one numeric factorisation and one pair of triangular solves
+        (``solve_pair_seconds``). Work per collision
         (:meth:`stats`) in these units is what the benchmarks report."""
         return dict(self._sim.floor())
 

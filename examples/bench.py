@@ -131,7 +131,8 @@ def speed(name: str, spec: dict, baseline: str | None) -> None:
     fl = floor(spec)
     print(f"  floor: N_c = {fl['contacts']}, nnz(L) = {fl['nnz_factor']}, one solve pair "
           f"{fl['solve_pair_seconds'] * 1e6:.0f} us, one numeric factorisation "
-          f"{fl['numeric_seconds'] * 1e3:.2f} ms (symbolic, AMD, {fl['symbolic_seconds'] * 1e3:.2f} ms)")
+          f"{fl['numeric_seconds'] * 1e3:.2f} ms (nested dissection {fl['order_seconds'] * 1e3:.1f} ms, "
+          f"symbolic {fl['symbolic_seconds'] * 1e3:.2f} ms)")
     runs = [("this build", measure(spec))]
     if baseline:
         runs.append(("baseline", measure_with(baseline, spec)))

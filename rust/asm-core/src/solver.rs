@@ -101,16 +101,76 @@ pub struct SolveCounts {
     pub pcg_iterations: u64,
 }
 
+/// METIS nested dissection (`METIS_NodeND`, fixed seed) of the graph of a symmetric pattern
+/// given as its lower triangle in CSC: `order[new] = old`. In 3D it leaves the factor of
+/// $N$ about half as full as AMD (DESIGN §4). Calls are serialised: METIS keeps state of its
+/// own between the calls of one thread, which concurrent threads must not share.
+pub fn nested_dissection(m: usize, col_ptr: &[usize], row_idx: &[usize]) -> Vec<usize> {
+    static METIS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    if m < 3 {
+        return (0..m).collect();
+    }
+    let mut deg = vec![0i32; m];
+    for j in 0..m {
+        for &i in &row_idx[col_ptr[j]..col_ptr[j + 1]] {
+            if i != j {
+                deg[i] += 1;
+                deg[j] += 1;
+            }
+        }
+    }
+    let mut xadj = vec![0i32; m + 1];
+    for j in 0..m {
+        xadj[j + 1] = xadj[j] + deg[j];
+    }
+    let mut next: Vec<i32> = xadj[..m].to_vec();
+    let mut adjncy = vec![0i32; xadj[m] as usize];
+    for j in 0..m {
+        for &i in &row_idx[col_ptr[j]..col_ptr[j + 1]] {
+            if i != j {
+                adjncy[next[i] as usize] = j as i32;
+                next[i] += 1;
+                adjncy[next[j] as usize] = i as i32;
+                next[j] += 1;
+            }
+        }
+    }
+    let mut options = [0i32; metis_sys::METIS_NOPTIONS as usize];
+    let mut nv = m as i32;
+    let (mut perm, mut iperm) = (vec![0i32; m], vec![0i32; m]);
+    let status = {
+        let _one_at_a_time = METIS.lock().unwrap_or_else(|e| e.into_inner());
+        // SAFETY: the arrays have the sizes METIS_NodeND documents (n + 1, 2|E|, n, n,
+        // NOPTIONS) and outlive the calls; the graph is symmetric without self-loops.
+        unsafe {
+            metis_sys::METIS_SetDefaultOptions(options.as_mut_ptr());
+            options[metis_sys::moptions_et_METIS_OPTION_NUMBERING as usize] = 0;
+            options[metis_sys::moptions_et_METIS_OPTION_SEED as usize] = 1;
+            metis_sys::METIS_NodeND(&mut nv, xadj.as_mut_ptr(), adjncy.as_mut_ptr(), std::ptr::null_mut(), options.as_mut_ptr(), perm.as_mut_ptr(), iperm.as_mut_ptr())
+        }
+    };
+    let order: Vec<usize> = perm.into_iter().map(|v| v as usize).collect();
+    let mut seen = vec![false; m];
+    let valid = status == metis_sys::rstatus_et_METIS_OK && order.iter().all(|&o| o < m && !std::mem::replace(&mut seen[o], true));
+    if valid {
+        order
+    } else {
+        (0..m).collect()
+    }
+}
+
 /// The floor of a collision's cost on one contact network, measured here: the cost of one
-/// pair of triangular solves and of one numeric factorisation of $N + \rho I$ (AMD order;
-/// medians of repeats).
+/// pair of triangular solves and of one numeric factorisation of $N + \rho I$, in the
+/// nested-dissection order that `pcg` uses (medians of repeats).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Floor {
     /// Contacts (rows of N).
     pub contacts: usize,
     /// Stored entries of the Cholesky factor.
     pub nnz_factor: usize,
-    /// The symbolic analysis (AMD order) [s].
+    /// The nested-dissection order [s].
+    pub order_seconds: f64,
+    /// The symbolic analysis in that order [s].
     pub symbolic_seconds: f64,
     /// One numeric factorisation [s].
     pub numeric_seconds: f64,
@@ -128,6 +188,10 @@ pub fn floor(pairs: &[(u32, u32)], normals: &[f64], d: usize, n_particles: usize
     let mut m = NMatrix::new(pairs, n_particles);
     m.assemble(normals, d, &vec![true; pairs.len()], 1e-12);
     let t = Instant::now();
+    let order = m.nested_dissection();
+    let order_seconds = t.elapsed().as_secs_f64();
+    m.set_order(Some(order));
+    let t = Instant::now();
     m.factorize();
     let first = t.elapsed().as_secs_f64();
     let numeric_seconds = median((0..5).map(|_| {
@@ -141,7 +205,7 @@ pub fn floor(pairs: &[(u32, u32)], normals: &[f64], d: usize, n_particles: usize
         m.solve_in_place(&mut b);
         t.elapsed().as_secs_f64()
     }).collect());
-    Floor { contacts: pairs.len(), nnz_factor: m.nnz_factor(), symbolic_seconds: (first - numeric_seconds).max(0.0), numeric_seconds, solve_pair_seconds }
+    Floor { contacts: pairs.len(), nnz_factor: m.nnz_factor(), order_seconds, symbolic_seconds: (first - numeric_seconds).max(0.0), numeric_seconds, solve_pair_seconds }
 }
 
 /// One entry of the lower triangle of $N$: `sign * n[a] . n[b]` (diagonal: `a == b`, value 2).
@@ -329,6 +393,11 @@ impl NMatrix {
     pub fn set_order(&mut self, order: Option<Vec<usize>>) {
         self.order = order;
         self.forget_symbolic();
+    }
+
+    /// METIS's nested-dissection order of this pattern's contacts (see [`nested_dissection`]).
+    pub fn nested_dissection(&self) -> Vec<usize> {
+        nested_dissection(self.dim(), &self.col_ptr, &self.row_idx)
     }
 
     /// The order of the contacts of the last symbolic analysis (`order[new] = old`), if any.
@@ -848,8 +917,8 @@ struct Entry {
 /// instead of analysing the current pattern: a symbolic analysis costs about as much as
 /// this many solves.
 const REANALYSE_AFTER: usize = 8;
-/// An inherited order (new contacts at its end) is replaced by a fresh AMD order once the
-/// contacts appended reach this fraction of the pattern.
+/// An inherited order (new contacts at its end) is replaced by a fresh nested dissection
+/// once the contacts appended reach this fraction of the pattern.
 const REORDER_FRACTION: f64 = 1.0 / 32.0;
 
 /// Number of contact patterns kept.
@@ -928,6 +997,11 @@ impl Factors {
     fn factorize(&mut self, j: usize) {
         self.stamp += 1;
         let e = &mut self.entries[j];
+        // `pcg` analyses few patterns and keeps each factor long: a nested dissection pays
+        if self.policy == SolverPolicy::Pcg && !e.m.is_analysed() && e.m.order.is_none() {
+            let o = e.m.nested_dissection();
+            e.m.set_order(Some(o));
+        }
         self.counts.symbolic += e.m.factorize() as u64;
         self.counts.numeric += 1;
         e.stamp = self.stamp;
@@ -991,7 +1065,7 @@ impl Factors {
     /// lacks masked) and the rest is bordered: no symbolic analysis, and the return is true.
     /// Otherwise `j` is factorised, analysed if it must be with the latest factor's order
     /// inherited (new contacts at its end: no ordering, only the elimination tree) or a fresh
-    /// AMD order.
+    /// nested dissection.
     fn refresh(&mut self, j: usize) -> bool {
         let base = self.latest().filter(|&k| k != j && !self.entries[j].m.is_analysed() && self.entries[k].m.is_analysed());
         if let Some(k) = base {
@@ -1203,6 +1277,17 @@ mod tests {
             let y: f64 = act.iter().enumerate().map(|(k, &c2)| (dense[r][k] + if r == k { 1e-12 } else { 0.0 }) * b[c2]).sum();
             assert!((y - b0[c]).abs() < 1e-10 * b0[c].abs(), "row {c}: {y} vs {}", b0[c]);
         }
+    }
+
+    #[test]
+    fn nested_dissection_is_a_permutation_and_repeatable() {
+        let pairs: Vec<(u32, u32)> = (0..40u32).flat_map(|i| [(i, i + 1), (i, (i + 7) % 41)]).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+        let m = NMatrix::new(&pairs, 41);
+        let o = m.nested_dissection();
+        assert_eq!(o, m.nested_dissection());
+        let mut sorted = o.clone();
+        sorted.sort();
+        assert_eq!(sorted, (0..pairs.len()).collect::<Vec<_>>());
     }
 
     #[test]

@@ -633,6 +633,7 @@ impl PySimulation {
         let d = PyDict::new(py);
         d.set_item("contacts", f.contacts)?;
         d.set_item("nnz_factor", f.nnz_factor)?;
+        d.set_item("order_seconds", f.order_seconds)?;
         d.set_item("symbolic_seconds", f.symbolic_seconds)?;
         d.set_item("numeric_seconds", f.numeric_seconds)?;
         d.set_item("solve_pair_seconds", f.solve_pair_seconds)?;
