@@ -936,51 +936,45 @@ where
         }
     }
 
-    /// $N^{-1} b$ for all the contacts `pairs` at the geometry `geo`, by iterative refinement
-    /// on $N + \rho I$ until the residual stops decreasing. Along a null direction of $N$ (the
-    /// new contact closes a state of self-stress) the response is large, of order $1/\rho$,
-    /// not infinite. A direct policy's factor depends on the matrix alone, so the LCP that
-    /// follows may share it; an iterative policy's state depends on its history, so it solves
-    /// on a matrix of its own, so that the trajectory does not depend on whether this is
-    /// computed.
+    /// $N^{-1} b$ for all the contacts `pairs` at the geometry `geo` (on a matrix of its own,
+    /// so that the trajectory does not depend on whether it is computed), by iterative
+    /// refinement on $N + \rho I$ until the residual stops decreasing. Along a null direction
+    /// of $N$ (the new contact closes a state of self-stress) the response is large, of order
+    /// $1/\rho$, not infinite.
     fn solve_refined(&mut self, pairs: &[(u32, u32)], geo: &Geometry, b: &[f64]) -> Vec<f64> {
         let m = b.len();
         let all = vec![true; m];
-        // each refinement needs its correction to the accuracy the loop below asks for
-        let tol = Tol::or_abs(1e-16);
-        let mut x = b.to_vec();
-        if self.lin.policy() == SolverPolicy::Pcg {
+        // a direct policy's factor depends on the matrix alone, so the LCP that follows may
+        // share it; an iterative policy's state depends on its history, so it solves aside
+        let (mut aside, j) = if self.lin.policy() == SolverPolicy::Pcg {
             let mut a = NMatrix::new(pairs, self.pos.len());
             a.assemble(&geo.normals, D, &all, PROX_SHIFT);
-            self.lin.solve_aside(&mut a, &mut x, tol);
-            return self.refine(b, x, |lin, r, mul| match mul {
-                true => a.mul(&r.to_vec(), r),
-                false => lin.solve_aside(&mut a, r, tol),
-            });
-        }
-        let j = self.factor(pairs, &all, geo, self.epoch);
-        self.lin.solve(j, &mut x, tol);
-        self.refine(b, x, |lin, r, mul| match mul {
-            true => lin.mul(j, &r.to_vec(), r),
-            false => lin.solve(j, r, tol),
-        })
-    }
-
-    /// Iterative refinement of `x` toward $N^{-1} b$ with `op(lin, r, true)`, the product with
-    /// N in place, and `op(lin, r, false)`, an approximate inverse in place, until the
-    /// residual stops halving.
-    fn refine(&mut self, b: &[f64], mut x: Vec<f64>, mut op: impl FnMut(&mut Factors, &mut [f64], bool)) -> Vec<f64> {
+            (Some(a), usize::MAX)
+        } else {
+            (None, self.factor(pairs, &all, geo, self.epoch))
+        };
+        // each correction is needed to the residual the loop below stops at
+        let tol = Tol::or_abs(1e-16);
+        let solve = |lin: &mut Factors, aside: &mut Option<NMatrix>, x: &mut [f64]| match aside {
+            Some(a) => lin.solve_aside(a, x, tol),
+            None => lin.solve(j, x, tol),
+        };
+        let mut x = b.to_vec();
+        solve(&mut self.lin, &mut aside, &mut x);
+        let mut r = vec![0.0; m];
         let mut last = f64::INFINITY;
         for _ in 0..MAX_PROX {
-            let mut r = x.clone();
-            op(&mut self.lin, &mut r, true);
+            match &aside {
+                Some(a) => a.mul(&x, &mut r),
+                None => self.lin.mul(j, &x, &mut r),
+            }
             r.iter_mut().zip(b).for_each(|(r, b)| *r = b - *r);
             let res = r.iter().fold(0.0f64, |a, v| a.max(v.abs()));
             if res <= 1e-15 || res > 0.5 * last {
                 break;
             }
             last = res;
-            op(&mut self.lin, &mut r, false);
+            solve(&mut self.lin, &mut aside, &mut r);
             x.iter_mut().zip(&r).for_each(|(x, d)| *x += d);
         }
         x

@@ -501,21 +501,6 @@ impl NMatrix {
         );
     }
 
-    /// Solves in place for the `k` right-hand sides of `b` (column-major, `dim()` each).
-    pub fn solve_many_in_place(&self, b: &mut [f64], k: usize) {
-        let m = self.pairs.len();
-        if m == 0 {
-            return;
-        }
-        let sym = self.symbolic.as_ref().unwrap();
-        LltRef::new(sym, &self.l_values).solve_in_place_with_conj(
-            Conj::No,
-            MatMut::from_column_major_slice_mut(b, m, k),
-            Par::Seq,
-            MemStack::new(&mut self.buffer.lock().unwrap()),
-        );
-    }
-
     /// $y = N x$ with the current values, without the shift (masked contacts: $y_c = x_c$).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
         y.iter_mut().for_each(|v| *v = 0.0);
