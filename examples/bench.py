@@ -84,11 +84,15 @@ def state(dim: int, n: int, p: float, seed: int = 1) -> dict:
     return read_state(path)
 
 
-def shear(st: dict, p: float, strain: float, solver: str | None = None) -> tuple[float, int, dict]:
+def simulation(st: dict, p: float, solver: str | None = None) -> asm_rs.Simulation:
     kw = {} if solver is None else {"solver": solver}
-    sim = asm_rs.Simulation.from_state(st["positions"], st["radii"], st["box_length"],
-                                       lees_edwards_offset=st["offset"], ensemble="pressure",
-                                       pressure=p, max_compression_rate=10.0, **kw)
+    return asm_rs.Simulation.from_state(st["positions"], st["radii"], st["box_length"],
+                                        lees_edwards_offset=st["offset"], ensemble="pressure",
+                                        pressure=p, max_compression_rate=10.0, **kw)
+
+
+def shear(st: dict, p: float, strain: float, solver: str | None = None) -> tuple[float, int, dict]:
+    sim = simulation(st, p, solver)
     s0 = sim.stats()
     t0 = time.perf_counter()
     sim.run(strain)
@@ -117,11 +121,7 @@ def measure_with(python: str, spec: dict) -> dict:
 
 
 def floor(spec: dict) -> dict:
-    st = load(spec)
-    sim = asm_rs.Simulation.from_state(st["positions"], st["radii"], st["box_length"],
-                                       lees_edwards_offset=st["offset"], ensemble="pressure",
-                                       pressure=spec["p"], max_compression_rate=10.0)
-    return sim.floor()
+    return simulation(load(spec), spec["p"]).floor()
 
 
 def speed(name: str, spec: dict, baseline: str | None) -> None:

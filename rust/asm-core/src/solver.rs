@@ -69,8 +69,8 @@ impl SolverPolicy {
 pub const PCG_TOL: f64 = 1e-12;
 /// Where PCG stops: once the residual (2-norm) is below `rel` times the right-hand side's or
 /// below `abs`, whichever is larger. A solve whose result only has to be accurate to a known
-/// absolute size (a correction of forces that are checked against their own tolerance) says
-/// so in `abs`, and a right-hand side already below it costs nothing.
+/// absolute size (the projection's correction, a refinement step) says so in `abs`, and a
+/// right-hand side already below it costs nothing.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Tol {
     /// Relative to the right-hand side.
@@ -401,15 +401,6 @@ impl NMatrix {
     /// METIS's nested-dissection order of this pattern's contacts (see [`nested_dissection`]).
     pub fn nested_dissection(&self) -> Vec<usize> {
         nested_dissection(self.dim(), &self.col_ptr, &self.row_idx)
-    }
-
-    /// The order of the contacts of the last symbolic analysis (`order[new] = old`), if any.
-    pub fn analysed_order(&self) -> Option<Vec<usize>> {
-        if let Some(o) = &self.order {
-            return Some(o.clone());
-        }
-        let perm = self.symbolic.as_ref()?.perm()?;
-        Some(perm.arrays().0.to_vec())
     }
 
     /// Whether the pattern has been analysed.
@@ -785,41 +776,38 @@ impl Factors {
 
     /// [`Factors::solve`], iterating from the guess `x0` when the policy iterates.
     fn solve_from(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) {
-        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() {
-            if let Some(k) = self.latest() {
-                let (a, p) = (&self.entries[j].m, &self.entries[k].m);
-                let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
-                let before = self.counts;
-                if let Some(it) = pcg(a, p, self.entries[k].stamp, &map, &mut self.border, b, x0, tol, &mut self.counts) {
-                    // refactorise once this solve cost more than the average solve since the
-                    // last factorisation, that factorisation and the border's set-up solves
-                    // included (a restart rule that minimises the mean cost while the
-                    // iterations grow with the staleness)
-                    let cost = it as f64 * p.iteration_flops();
-                    self.since_flops += self.setup_flops(before, p.iteration_flops());
-                    self.since_flops += cost;
-                    self.since_solves += 1;
-                    if cost * self.since_solves as f64 > self.since_flops {
-                        self.refresh(j);
-                    }
-                    return;
+        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
+            let before = self.counts;
+            if let Some(it) = self.pcg_latest(j, b, x0, tol) {
+                // refactorise once this solve cost more than the average solve since the
+                // last factorisation, that factorisation and the border's set-up solves
+                // included (a restart rule that minimises the mean cost while the
+                // iterations grow with the staleness)
+                let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
+                let cost = it as f64 * iteration;
+                self.since_flops += self.setup_flops(before, iteration);
+                self.since_flops += cost;
+                self.since_solves += 1;
+                if cost * self.since_solves as f64 > self.since_flops {
+                    self.refresh(j);
                 }
-                // not converged: a fresh factor, then PCG once more if it is not of `j` itself
-                if self.refresh(j) {
-                    let k = self.latest().unwrap();
-                    let (a, p) = (&self.entries[j].m, &self.entries[k].m);
-                    let map = index_map(a.pairs(), p.pairs());
-                    if pcg(a, p, self.entries[k].stamp, &map, &mut self.border, b, x0, tol, &mut self.counts).is_some() {
-                        return;
-                    }
-                }
+                return;
+            }
+            // not converged: a fresh factor, then PCG once more if it is not of `j` itself
+            if self.refresh(j) && self.pcg_latest(j, b, x0, tol).is_some() {
+                return;
             }
         }
-        if !self.entries[j].m.is_factored() {
-            self.factorize(j);
-        }
-        self.entries[j].m.solve_in_place(b);
-        self.counts.solves += 1;
+        self.solve_exact(j, b);
+    }
+
+    /// PCG on matrix `j` with the latest factor (bordered): the iterations, or `None` (and
+    /// `b` unchanged) when there is no factor or PCG does not converge.
+    fn pcg_latest(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) -> Option<usize> {
+        let k = self.latest()?;
+        let (a, p) = (&self.entries[j].m, &self.entries[k].m);
+        let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
+        pcg(a, p, self.entries[k].stamp, &map, &mut self.border, b, x0, tol, &mut self.counts)
     }
 
     /// A factor of the current values of matrix `j` for `Pcg`. If `j`'s pattern has not been
@@ -852,7 +840,7 @@ impl Factors {
                 self.factorize(k);
                 return true;
             }
-            let order = p.analysed_order().map(|o| inherit_order(&o, p.pairs(), a.pairs()));
+            let order = p.order.as_deref().map(|o| inherit_order(o, p.pairs(), a.pairs()));
             let appended = self.entries[k].appended + beyond;
             let e = &mut self.entries[j];
             match order {

@@ -176,7 +176,7 @@ impl Border {
         }
         for (w, row) in rows.into_iter().enumerate() {
             let pair = a.pairs[b.new[w]];
-            let (row, mut y) = match b.columns.new.iter().find(|x| x.0 == pair) {
+            let (full, mut y) = match b.columns.new.iter().find(|x| x.0 == pair) {
                 Some(x) => (x.1.clone(), x.2.clone()),
                 None => {
                     let mut y = vec![0.0; p.dim()];
@@ -190,12 +190,12 @@ impl Border {
                 }
             };
             // F^{-1} [B; 0] on the covered contacts: the couplings to removed ones taken out
-            let row: Vec<(usize, f64)> = row.into_iter().filter(|&(t, _)| pmask[t] && hit[t]).collect();
             for (t, z) in b.removed.iter().zip(&b.zr) {
-                if let Some(&(_, v)) = b.columns.new.iter().find(|x| x.0 == pair).and_then(|x| x.1.iter().find(|e| e.0 == *t)) {
+                if let Some(&(_, v)) = full.iter().find(|e| e.0 == *t) {
                     y.iter_mut().zip(z).for_each(|(y, z)| *y -= v * z);
                 }
             }
+            let row: Vec<(usize, f64)> = full.into_iter().filter(|&(t, _)| hit[t]).collect();
             b.eliminate(&mut y);
             b.rows.push(row);
             b.y.push(y);
