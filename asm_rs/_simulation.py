@@ -44,6 +44,7 @@ class Accuracy(TypedDict, total=False):
     """Accuracy knobs (units: strain and mean diameters); defaults in the README."""
 
     max_step: float
+    trajectory_tol: float
     max_displacement: float
     event_tol: float
     force_tol: float

@@ -549,7 +549,7 @@ def _prepare_from(scene: Scene, src: Path) -> Simulation:
     sim, _ = _load_checkpoint(src)
     state = sim.save_state()
     acc = vars(scene.accuracy)
-    state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol")]
+    state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol", "trajectory_tol")]
     state["solver"] = acc["solver"]
     sim = Simulation.restore(state)
     return sim.prepare_from(pressure=e.pressure, max_compression_rate=e.max_compression_rate,

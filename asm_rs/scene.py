@@ -156,6 +156,7 @@ class AccuracySpec:
     ``accuracy = "fast"`` (or ``"exact"``, ``"balanced"``) takes a named preset."""
 
     max_step: float = 0.05
+    trajectory_tol: float = 1e-5
     max_displacement: float = 0.02
     event_tol: float = 1e-10
     force_tol: float = 1e-9
@@ -166,6 +167,7 @@ class AccuracySpec:
 
     _checks = {
         "max_step": (_positive, "a finite number > 0"),
+        "trajectory_tol": (lambda v: 0 < v <= 0.1, "a number in (0, 0.1]"),
         "max_displacement": (_positive, "a finite number > 0"),
         "event_tol": (lambda v: 0 < v <= 1e-3, "a number in (0, 1e-3]"),
         "force_tol": (_positive, "a finite number > 0"),

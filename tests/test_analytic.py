@@ -77,12 +77,12 @@ def rows(sim, kind=None):
 # --------------------------------------------------------------------------
 
 
-def rotating_pair(theta0, dim, radii=(0.5, 0.5)):
+def rotating_pair(theta0, dim, radii=(0.5, 0.5), accuracy=FINE):
     a = np.array(radii, dtype=np.float64)
     c = np.full(dim, L / 2)
     d = a.sum() * direction(theta0, dim)
     R = np.array([c - d / 2, c + d / 2])
-    return asm_rs.Simulation.from_state(R, a, L, accuracy=FINE), a.sum()
+    return asm_rs.Simulation.from_state(R, a, L, accuracy=accuracy), a.sum()
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -220,6 +220,45 @@ def test_free_pair_collision_and_opening(dim, radii):
     assert {ev[1]["i"], ev[1]["k"]} == {0, 1}
     assert ev[1]["strain"] == pytest.approx(gamma_open, abs=EVENT_TOL)
     np.testing.assert_allclose(sim.nonaffine_velocities, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("theta0", [3 * np.pi / 4, 2.4])
+def test_default_preset_holds_the_rotating_pair_to_1e_6(dim, theta0):
+    """The step's error control alone (no hand-set max_step) keeps the orientation, the
+    force and the opening strain within 1e-6 of the closed form (Heun at max_step 0.05,
+    without error control, was off by 1e-4)."""
+    sim, sigma = rotating_pair(theta0, dim, accuracy=None)
+    cot0 = 1.0 / np.tan(theta0)
+    gamma_open = -cot0
+    while sim.strain + 0.05 < gamma_open - 0.02:
+        sim.run(0.05)
+        n_exp = expected_direction(cot0 + sim.strain, dim)
+        _, n, f = pair_state(sim)
+        np.testing.assert_allclose(n, n_exp, atol=1e-6, err_msg=f"strain {sim.strain}")
+        assert f == pytest.approx(-sigma * n_exp[0] * n_exp[1] / 2, abs=1e-6 * sigma)
+    sim.run(gamma_open + 0.1 - sim.strain)
+    ev = rows(sim)
+    assert [e["kind"] for e in ev] == ["opening"]
+    assert ev[0]["strain"] == pytest.approx(gamma_open, abs=1e-6)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_default_preset_holds_the_free_pair_to_1e_6(dim):
+    """Collision and opening strains of a free pair, at the default preset."""
+    dx0, dy = -1.5, 0.8
+    c = np.full(dim, L / 2)
+    d0 = np.zeros(dim)
+    d0[0], d0[1] = dx0, dy
+    sim = asm_rs.Simulation.from_state(np.array([c - d0 / 2, c + d0 / 2]), np.full(2, 0.5), L)
+    h = np.sqrt(1.0 - dy**2)
+    gamma_c = (-h - dx0) / dy
+    gamma_open = gamma_c + h / dy
+    sim.run(gamma_open + 0.1)
+    ev = rows(sim)
+    assert [e["kind"] for e in ev] == ["collision", "opening"]
+    assert ev[0]["strain"] == pytest.approx(gamma_c, abs=1e-9)
+    assert ev[1]["strain"] == pytest.approx(gamma_open, abs=1e-6)
 
 
 def test_pair_moving_apart_never_collides():

@@ -108,6 +108,7 @@ def test_positions_of_a_wrong_dtype(bad):
 
 
 @pytest.mark.parametrize("acc, field", [({"max_step": "small"}, "max_step"), ({"solver": 3}, "solver"),
-                                        ({1: 0.1}, "accuracy"), ({"max_step": -1.0}, "max_step")])
+                                        ({1: 0.1}, "accuracy"), ({"max_step": -1.0}, "max_step"),
+                                        ({"trajectory_tol": 0.5}, "trajectory_tol"), ({"trajectory_tol": 0.0}, "trajectory_tol")])
 def test_accuracy_values_of_a_wrong_type(acc, field):
     raises_naming(field, asm_rs.Simulation.from_state, GOOD_R, GOOD_A, L, accuracy=acc)

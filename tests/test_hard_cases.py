@@ -84,13 +84,16 @@ def test_over_constrained_cluster_under_compression(build, n_contacts, n_self_st
         s = assert_physical(sim, max_rate=rate)
         assert len(s["contacts"]) == n_contacts and np.all(s["forces"] > 0)
         S = s["constraint_matrix"].toarray()
-        assert scipy.linalg.null_space(S.T).shape[1] == n_self_stress
+        # the self-stresses: singular values of S at the accuracy of the geometry (gaps held
+        # to projection_tol = 1e-13), every other one O(1)
+        sv = scipy.linalg.svdvals(S)
+        assert np.sum(sv < 1e-11 * sv[0]) == n_self_stress and sv[-n_self_stress - 1] > 1e-3 * sv[0]
         st = dense.solve_state(s["positions"], a, s["box_length"], s["offset"], kappa=s["kappa"])
         assert s["pressure"] == pytest.approx(st["pressure"], rel=1e-12)
         assert s["shear_stress"] == pytest.approx(st["shear_stress"], rel=1e-12)
         keys, fe, fd = dense.aligned_forces(s["contacts"], s["forces"], st["pairs"], st["f"])
         Sk, *_ = dense.build_S(s["positions"], a, s["box_length"], s["offset"], np.array(keys))
-        Z = scipy.linalg.null_space(Sk.T)
+        Z = scipy.linalg.null_space(Sk.T, rcond=1e-11)
         f_min = fd - Z @ (Z.T @ fd)
         assert np.all(f_min > 0)
         np.testing.assert_allclose(fe, f_min, rtol=0, atol=1e-10 * np.abs(f_min).max())

@@ -86,6 +86,7 @@ BAD = [
     ({"accuracy": {"tolerance": 1.0}}, "scene.accuracy.tolerance", "unknown field"),
     ({"accuracy": {"solver": "lu"}}, "scene.accuracy.solver = 'lu'", '"refactor" or "reuse" or "pcg"'),
     ({"accuracy": {"solver_tol": 1e-3}}, "scene.accuracy.solver_tol = 0.001", "1e-16, 1e-6"),
+    ({"accuracy": {"trajectory_tol": 1.0}}, "scene.accuracy.trajectory_tol = 1.0", "a number in"),
     ({"accuracy": "sloppy"}, "scene.accuracy = 'sloppy'", '"exact", "balanced", "fast"'),
     ({"observables": {"colisions": {}}}, "scene.observables.colisions", "allowed are collisions"),
     ({"observables": {"collisions": {"every": 0}}}, "scene.observables.collisions.every = 0", ">= 1"),

@@ -2,9 +2,9 @@
 //!
 //! Between events the contact network is fixed and the system moves on the constraint
 //! manifold (every contact at exactly touching distance) with the velocities of the exact
-//! solve: a Heun step, then a Gauss–Newton projection back onto the manifold. A step ends at
-//! the earliest collision of an approaching pair, force zero-crossing of a contact, or the
-//! accuracy bound; events are located to a tolerance and resolved one at a time with the
+//! solve: a third-order Runge–Kutta step under an embedded error estimate, then a
+//! Gauss–Newton projection back onto the manifold. A step ends at the earliest collision of
+//! an approaching pair, force zero-crossing of a contact, or the accuracy bound; events are located to a tolerance and resolved one at a time with the
 //! LCP $f = \arg\min_{f \ge 0} \tfrac12 f^\top N f + f^\top (\gamma + \kappa r)$.
 
 use nalgebra::SVector;
@@ -123,6 +123,8 @@ enum Attempt<const D: usize> {
     Done(Trial<D>),
     /// A crossing at this time inside the step, seen at the predictor.
     Early(f64),
+    /// The step's error estimate exceeds `trajectory_tol`: retry with this length.
+    Inaccurate(f64),
     /// The network has no solution over the step.
     Unsolvable,
 }
@@ -137,6 +139,8 @@ struct Trial<const D: usize> {
     vna: Vec<Vect<D>>,
     /// Non-affine displacement of each particle over the step.
     du: Vec<Vect<D>>,
+    /// The step length that would bring the error estimate to 0.9 `trajectory_tol`.
+    next_dt: f64,
 }
 
 struct NeighbourList<const D: usize> {
@@ -206,6 +210,15 @@ pub const SINGULAR_RESPONSE: f64 = 1e-6;
 /// 0.92 → 0.19 rejected; 3D N = 2000 p = 100: 2.26 → 1.98).
 const LINEAR_AIM: f64 = 0.9;
 /// Accepted steps in a row at the smallest step length before a run fails as stalled.
+/// Bogacki–Shampine stages after the first: (c_j, a_j·), the stage at c_j dt from the start.
+const BS3_STAGES: [(f64, &[f64]); 2] = [(0.5, &[0.5]), (0.75, &[0.0, 0.75])];
+/// Its third-order weights (the fourth stage, at the end, is the next step's first).
+const BS3_B: [f64; 3] = [2.0 / 9.0, 1.0 / 3.0, 4.0 / 9.0];
+/// Third- minus second-order weights (7/24, 1/4, 1/3, 1/8): the error estimate.
+const BS3_E: [f64; 4] = [2.0 / 9.0 - 7.0 / 24.0, 1.0 / 3.0 - 0.25, 4.0 / 9.0 - 1.0 / 3.0, -0.125];
+/// Σ_j E_j a_jl: the error of the shear advection of the non-affine transverse motion
+/// (in units of dt², against stage l's velocity).
+const BS3_E_SHEAR: [f64; 3] = [1.0 / 72.0, 1.0 / 24.0, -1.0 / 18.0];
 const MAX_FLOOR_STEPS: u64 = 100_000;
 /// Proximal steps allowed per solve before the forces are declared divergent.
 const MAX_PROX: usize = 200;
@@ -241,6 +254,8 @@ pub struct Simulation<const D: usize> {
     approach: Option<(f64, Vec<(u32, u32, f64, f64)>)>,
     /// Accepted steps in a row at the floor length: a stalled state fails instead of hanging.
     floor_steps: u64,
+    /// Step length proposed by the error control of the last accepted step.
+    next_dt: f64,
     /// Contacts (sorted) whose opening the LCP refused since the last collision: on a singular
     /// N their force sits at the round-off of the solves along its null space, and a step is
     /// not shortened again for it to cross zero (it still opens at a step's end if the LCP
@@ -439,6 +454,7 @@ where
             epoch: 0,
             approach: None,
             floor_steps: 0,
+            next_dt: f64::INFINITY,
             held: Vec::new(),
             self_stress: None,
             nlist: NeighbourList {
@@ -685,6 +701,7 @@ where
         self.approach = None;
         self.held.clear();
         self.floor_steps = 0;
+        self.next_dt = f64::INFINITY;
         Ok(())
     }
     /// The configuration (positions, radii, box, strain).
@@ -866,7 +883,8 @@ where
         let (mut res, mut scale) = (0.0f64, 0.0f64);
         for x in (0..z.len()).filter(|&x| mask[x]) {
             res = res.max((nz[x] + geo.gamma[x] + kappa * geo.r[x]).abs());
-            scale = scale.max(geo.gamma[x].abs() + (kappa * geo.r[x]).abs() + 4.0 * z[x].abs());
+            // at least the round-off of γ itself: a contact at its opening has γ = 0, z = 0
+            scale = scale.max(geo.gamma[x].abs() + (kappa * geo.r[x]).abs() + 4.0 * z[x].abs()).max(f64::EPSILON * geo.r[x]);
         }
         res <= self.acc.solver_tol * scale
     }
@@ -1230,55 +1248,101 @@ where
         t_est
     }
 
-    /// One Heun step of size `dt` on the current network, projected onto the manifold.
-    /// [`Attempt::Early`] when the Euler predictor already shows a crossing well inside the
-    /// step (see `first_crossing`; the corrector is then skipped), and
-    /// [`Attempt::Unsolvable`] when the network cannot be held over the step (no forces solve
-    /// it, or the projection stalls): a contact has to open within it.
-    /// Without `early` the step is always completed.
+    /// One Bogacki–Shampine step of size `dt` on the current network (third order, with an
+    /// embedded second-order solution for the error estimate; the last stage is the next
+    /// step's first), projected onto the manifold. [`Attempt::Early`] when the third stage
+    /// (at 3/4 of the step) already shows a crossing well inside the step (see
+    /// `first_crossing`; the rest is then skipped), [`Attempt::Inaccurate`] when the error
+    /// estimate exceeds `trajectory_tol` (see `error_ratio`), and [`Attempt::Unsolvable`] when
+    /// the network cannot be held over the step (no forces solve it, or the projection
+    /// stalls): a contact has to open within it. Without `early` the step is always completed.
     fn integrate(&mut self, dt: f64, early: bool, free0: &[(u32, u32, f64, f64)], ftol: f64, eh: f64, crossed: &mut [bool]) -> Attempt<D> {
         let (net, mask) = (self.net.clone(), self.mask.clone());
-        let k0 = self.kappa;
-        let b0 = self.bx;
-        let (l0, o0) = (b0.length, b0.offset);
-        let v0: Vec<Vect<D>> = self.pos.iter().zip(&self.vna).map(|(p, v)| self.vf(p, k0) + v).collect();
-        let pos_s: Vec<Vect<D>> = self.pos.iter().zip(&v0).map(|(p, v)| p + v * dt).collect();
-        // δx/L advances exactly by the strain, whatever the dilation
-        let l_s = l0 + dt * k0 * l0;
-        let bx_s = LeBox { length: l_s, offset: (o0 / l0 + dt) * l_s };
-        self.epoch += 1;
-        let geo_s = self.geometry(&pos_s, bx_s, &net);
-        let j = self.factor(&net, &mask, &geo_s, self.epoch);
-        let Some((f_s, k_s)) = self.forces_on(j, &geo_s, &mask, bx_s.length.powi(D as i32), &self.fnet.clone(), k0) else {
-            return Attempt::Unsolvable;
-        };
-        let vna_s = self.vna_of(&net, &geo_s.normals, &f_s);
-        if early {
-            let t = self.first_crossing(free0, &f_s, &pos_s, bx_s, &vna_s, k_s, dt, ftol, eh, crossed);
-            if t < 0.9 * dt {
-                return Attempt::Early(t);
+        let n = self.pos.len();
+        let (l0, o0) = (self.bx.length, self.bx.offset);
+        // stage j: velocities (affine and non-affine), non-affine part, κ, box length
+        let mut vel = vec![(0..n).map(|a| self.vf(&self.pos[a], self.kappa) + self.vna[a]).collect::<Vec<_>>()];
+        let mut vna = vec![self.vna.clone()];
+        let mut kap = vec![self.kappa];
+        let mut len = vec![l0];
+        let mut f_prev = self.fnet.clone();
+        for (j, (c, row)) in BS3_STAGES.iter().enumerate() {
+            let pos: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + row.iter().zip(&vel).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w) * dt).collect();
+            let l = l0 + dt * row.iter().zip(kap.iter().zip(&len)).map(|(w, (k, l))| w * k * l).sum::<f64>();
+            // δx/L advances exactly by the strain, whatever the dilation
+            let bx = LeBox { length: l, offset: (o0 / l0 + c * dt) * l };
+            self.epoch += 1;
+            let geo = self.geometry(&pos, bx, &net);
+            let m = self.factor(&net, &mask, &geo, self.epoch);
+            let Some((f, k)) = self.forces_on(m, &geo, &mask, l.powi(D as i32), &f_prev, kap[j]) else {
+                return Attempt::Unsolvable;
+            };
+            let v = self.vna_of(&net, &geo.normals, &f);
+            if early && j + 1 == BS3_STAGES.len() {
+                let t = self.first_crossing(free0, &f, &pos, bx, &v, k, c * dt, ftol, eh, crossed);
+                if t < 0.9 * c * dt {
+                    return Attempt::Early(t);
+                }
             }
+            vel.push((0..n).map(|a| self.vf(&pos[a], k) + v[a]).collect());
+            vna.push(v);
+            kap.push(k);
+            len.push(l);
+            f_prev = f;
         }
-        let mut pos1 = Vec::with_capacity(self.pos.len());
-        let mut du = Vec::with_capacity(self.pos.len());
-        for a in 0..self.pos.len() {
-            let v_s = self.vf(&pos_s[a], k_s) + vna_s[a];
-            pos1.push(self.pos[a] + (v0[a] + v_s) * (0.5 * dt));
-            du.push((self.vna[a] + vna_s[a]) * (0.5 * dt));
-        }
-        let l1 = l0 + 0.5 * dt * (k0 * l0 + k_s * l_s);
+        let mut pos1: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + BS3_B.iter().zip(&vel).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w) * dt).collect();
+        let mut du: Vec<Vect<D>> = (0..n).map(|a| BS3_B.iter().zip(&vna).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w) * dt).collect();
+        let l1 = l0 + dt * BS3_B.iter().zip(kap.iter().zip(&len)).map(|(w, (k, l))| w * k * l).sum::<f64>();
         let mut bx1 = LeBox { length: l1, offset: (o0 / l0 + dt) * l1 };
         if self.project(&mut pos1, &mut bx1, &net, &mask, &mut du).is_err() {
             return Attempt::Unsolvable;
         }
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &net);
-        let j = self.factor(&net, &mask, &geo1, self.epoch);
-        let Some((f1, k1)) = self.forces_on(j, &geo1, &mask, bx1.length.powi(D as i32), &f_s, k_s) else {
+        let m = self.factor(&net, &mask, &geo1, self.epoch);
+        let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &f_prev, kap[kap.len() - 1]) else {
             return Attempt::Unsolvable;
         };
         let vna1 = self.vna_of(&net, &geo1.normals, &f1);
-        Attempt::Done(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du })
+        vna.push(vna1.clone());
+        kap.push(k1);
+        let ratio = self.error_ratio(dt, &vna, &kap, &du);
+        // the estimate is of third order in dt, the displacement of first. Far below the
+        // tolerance (a short step, landing on an event) it is round-off of the solves, and
+        // the proposal of the last step it limited is kept instead: the step lengths, and so
+        // the trajectory, do not depend on the round-off of the solves.
+        let next_dt = if ratio >= 0.01 { 0.9 * dt / ratio.sqrt() } else { self.next_dt.max(9.0 * dt) };
+        if early && ratio > 1.0 {
+            return Attempt::Inaccurate(next_dt.max(0.2 * dt));
+        }
+        Attempt::Done(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du, next_dt })
+    }
+
+    /// The embedded error estimate of a step of length `dt` (the difference between its
+    /// third- and second-order solutions, an upper bound of the third-order one's error) over
+    /// `trajectory_tol` times the step's displacement: the step is accurate when this is at
+    /// most 1. Measured on the motion relative to the affine flow, where the integration error
+    /// lies (the affine flow is linear, and integrated consistently with the box): for each
+    /// particle, the difference of its non-affine displacements and of their shear advection;
+    /// for the box, the difference of its dilation across a mean diameter. The displacement
+    /// is the step's largest non-affine displacement `du` plus the affine motion (shear and
+    /// dilation) across a mean diameter: it does not vanish where the forces do, at an
+    /// opening. `vna`, `kap`: the four stages' non-affine velocities and κ.
+    fn error_ratio(&self, dt: f64, vna: &[Vec<Vect<D>>], kap: &[f64], du: &[Vect<D>]) -> f64 {
+        let mut err = 0.0f64;
+        for a in 0..du.len() {
+            let e = BS3_E.iter().zip(vna).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w);
+            let shear: f64 = BS3_E_SHEAR.iter().zip(vna).map(|(w, v)| w * v[a][1]).sum();
+            err = err.max(dt * (e.norm() + dt * shear.abs()));
+        }
+        let sigma = self.mean_diameter;
+        err += dt * sigma * BS3_E.iter().zip(kap).map(|(w, k)| w * k).sum::<f64>().abs();
+        if err == 0.0 {
+            return 0.0;
+        }
+        let kmax = kap.iter().fold(0.0f64, |m, k| m.max(k.abs()));
+        let disp = du.iter().fold(0.0f64, |m, d| m.max(d.norm())) + dt * (1.0 + kmax) * sigma;
+        err / (self.acc.trajectory_tol * disp)
     }
 
     fn is_contact(&self, p: (u32, u32)) -> bool {
@@ -1357,15 +1421,15 @@ where
                     reached: self.packing_fraction(),
                 });
             }
-            // dt at which Heun's L(dt) = L0 (1 + κ dt + κ² dt²/2) reaches the target
+            // dt at which a step's L(dt) = L0 (1 + x + x²/2 + x³/6), x = κ dt, reaches the
+            // target (Newton from the linear root; the cubic is monotone in x)
             let k = self.kappa;
             let ratio = l_target / self.bx.length;
-            let disc = 1.0 - 2.0 * (1.0 - ratio);
-            let dt_hit = if disc > 0.0 {
-                (-1.0 + disc.sqrt()) / k
-            } else {
-                f64::INFINITY
-            };
+            let mut x = ratio - 1.0;
+            for _ in 0..8 {
+                x -= (1.0 + x + x * x / 2.0 + x * x * x / 6.0 - ratio) / (1.0 + x + x * x / 2.0);
+            }
+            let dt_hit = if k != 0.0 && x.is_finite() { x / k } else { f64::INFINITY };
             let dt_hit = if dt_hit > 0.0 { dt_hit } else { f64::INFINITY };
             let before = self.strain;
             self.step(dt_hit.min(self.acc.max_step))?;
@@ -1444,6 +1508,7 @@ where
             let t = predicted_contact(h, hd, before, crossing_level(h, eh));
             dt = dt.min(if before.is_some() { t } else { LINEAR_AIM * t });
         }
+        dt = dt.min(self.next_dt);
         let dt_floor = 1e-15 * (1.0 + self.strain.abs());
         dt = dt.max(dt_floor);
         let ftol = self.acc.force_tol * self.force_scale();
@@ -1460,6 +1525,11 @@ where
                     }
                     self.stats.rejected_steps += 1;
                     dt = (0.5 * dt).max(dt_floor);
+                    continue;
+                }
+                Attempt::Inaccurate(t) => {
+                    self.stats.rejected_steps += 1;
+                    dt = t.max(dt_floor);
                     continue;
                 }
                 Attempt::Early(t) => (t, None),
@@ -1506,6 +1576,7 @@ where
         self.fnet = trial.forces;
         self.nlist.affine += dt * (1.0 + self.kappa.abs().max(trial.kappa.abs()));
         self.kappa = trial.kappa;
+        self.next_dt = trial.next_dt;
         self.commit();
         for (u, d) in self.nlist.u.iter_mut().zip(&trial.du) {
             *u += d;

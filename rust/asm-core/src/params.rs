@@ -42,6 +42,11 @@ impl Ensemble {
 pub struct Accuracy {
     /// Largest strain step between events.
     pub max_step: f64,
+    /// Local error allowed per step, relative to the step's displacement (non-affine, plus the
+    /// affine motion across a mean diameter): the embedded estimate of the Bogacki–Shampine
+    /// pair (the error of its second-order solution, an upper bound of the third-order one
+    /// that is kept) is held below it.
+    pub trajectory_tol: f64,
     /// Largest non-affine displacement of any particle in one step (in diameters).
     pub max_displacement: f64,
     /// A collision is located when the gap of the approaching pair is within this (in diameters).
@@ -64,6 +69,7 @@ impl Default for Accuracy {
     fn default() -> Self {
         Accuracy {
             max_step: 0.05,
+            trajectory_tol: 1e-5,
             max_displacement: 0.02,
             event_tol: 1e-10,
             force_tol: 1e-9,
@@ -95,6 +101,7 @@ impl Accuracy {
         match name {
             "exact" => Some(Accuracy {
                 max_step: 0.02,
+                trajectory_tol: 1e-6,
                 max_displacement: 0.01,
                 event_tol: 1e-12,
                 force_tol: 1e-11,
@@ -109,6 +116,7 @@ impl Accuracy {
                 projection_tol: 1e-10,
                 solver_tol: 1e-12,
                 max_displacement: 0.05,
+                trajectory_tol: 1e-4,
                 ..d
             }),
             _ => None,
@@ -119,6 +127,9 @@ impl Accuracy {
     pub fn validate(&self) -> Result<()> {
         positive("max_step", self.max_step)?;
         positive("max_displacement", self.max_displacement)?;
+        if !(self.trajectory_tol > 0.0 && self.trajectory_tol <= 0.1) {
+            return Err(AsmError::invalid("trajectory_tol", self.trajectory_tol, "a number in (0, 0.1]"));
+        }
         positive("event_tol", self.event_tol)?;
         positive("force_tol", self.force_tol)?;
         positive("projection_tol", self.projection_tol)?;

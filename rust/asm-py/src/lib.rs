@@ -199,6 +199,7 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
             }
             let slot = match key.as_str() {
                 "max_step" => &mut a.max_step,
+                "trajectory_tol" => &mut a.trajectory_tol,
                 "max_displacement" => &mut a.max_displacement,
                 "event_tol" => &mut a.event_tol,
                 "force_tol" => &mut a.force_tol,
@@ -211,7 +212,7 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
                         AsmError::invalid(
                             "accuracy",
                             format!("{key:?}"),
-                            "keys max_step, max_displacement, event_tol, force_tol, projection_tol, skin, solver_tol, solver",
+                            "keys max_step, trajectory_tol, max_displacement, event_tol, force_tol, projection_tol, skin, solver_tol, solver",
                         ),
                     ))
                 }
@@ -236,6 +237,7 @@ fn accuracy_preset<'py>(py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyDi
 fn accuracy_dict<'py>(py: Python<'py>, a: Accuracy) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("max_step", a.max_step)?;
+    d.set_item("trajectory_tol", a.trajectory_tol)?;
     d.set_item("max_displacement", a.max_displacement)?;
     d.set_item("event_tol", a.event_tol)?;
     d.set_item("force_tol", a.force_tol)?;
@@ -531,7 +533,7 @@ impl PySimulation {
         let a = st.accuracy;
         d.set_item(
             "accuracy",
-            PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin, a.solver_tol]),
+            PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin, a.solver_tol, a.trajectory_tol]),
         )?;
         d.set_item("solver", a.solver.name())?;
         let o = st.observe;
@@ -567,7 +569,8 @@ impl PySimulation {
                 max_compression_rate: get("max_compression_rate")?.extract()?,
             },
         };
-        if acc.len() != 7 || obs.len() != 3 || net.len() % 2 != 0 {
+        // checkpoints written before trajectory_tol existed hold 7 knobs: the default is taken
+        if !(acc.len() == 7 || acc.len() == 8) || obs.len() != 3 || net.len() % 2 != 0 {
             return Err(to_pyerr(py, AsmError::invalid("checkpoint", "malformed accuracy/observe/net", "a dict from save()")));
         }
         let sd: Bound<'_, PyDict> = get("stats")?.cast_into()?;
@@ -605,6 +608,7 @@ impl PySimulation {
                 projection_tol: acc[4],
                 skin: acc[5],
                 solver_tol: acc[6],
+                trajectory_tol: acc.get(7).copied().unwrap_or(Accuracy::default().trajectory_tol),
                 solver,
             },
             observe: Observe { response_every: obs[0], pre_state_every: obs[1], fields_every: obs[2] },

@@ -102,3 +102,28 @@ fn fine() -> Accuracy {
         ..Accuracy::default()
     }
 }
+
+/// The default preset, without a hand-set `max_step`: the step's error control alone holds
+/// the rotating pair's orientation and opening strain to 1e-6 (Heun at the default
+/// `max_step`, without error control, was off by 1e-4).
+#[test]
+fn default_preset_holds_the_rotating_pair_to_1e_6() {
+    let th0: f64 = 2.4;
+    let (l, c) = (10.0, [5.0, 5.0]);
+    let p0 = [c[0] - 0.5 * th0.cos(), c[1] - 0.5 * th0.sin()];
+    let p1 = [c[0] + 0.5 * th0.cos(), c[1] + 0.5 * th0.sin()];
+    let mut sim = Simulation::<2>::from_state(vec![p0, p1], vec![0.5, 0.5], l, 0.0, Ensemble::Volume, Accuracy::default()).unwrap();
+    let g_open = -1.0 / th0.tan();
+    while sim.strain() + 0.05 < g_open - 0.02 {
+        sim.run(0.05).unwrap();
+        let p = sim.positions();
+        let dx = p[1][0] - p[0][0];
+        let th = (p[1][1] - p[0][1]).atan2(dx - l * (dx / l).round());
+        let th_exact = std::f64::consts::FRAC_PI_2 - (1.0 / th0.tan() + sim.strain()).atan();
+        assert!((th - th_exact).abs() < 1e-6, "θ {th} vs {th_exact} at strain {}", sim.strain());
+    }
+    sim.run(g_open + 0.1 - sim.strain()).unwrap();
+    let ev = sim.events();
+    assert_eq!(ev.len(), 1, "{ev:?}");
+    assert!((ev[0].strain - g_open).abs() < 1e-6, "{} vs {g_open}", ev[0].strain);
+}
