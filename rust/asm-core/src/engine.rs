@@ -1345,11 +1345,12 @@ where
         vna.push(vna1.clone());
         kap.push(k1);
         let ratio = self.error_ratio(dt, &vna, &kap, &du);
-        // the estimate is of third order in dt, the displacement of first. Far below the
-        // tolerance (a short step, landing on an event) it is round-off of the solves, and
-        // the proposal of the last step it limited is kept instead: the step lengths, and so
-        // the trajectory, do not depend on the round-off of the solves.
-        let next_dt = if ratio >= 0.01 { 0.9 * dt / ratio.sqrt() } else { self.next_dt.max(9.0 * dt) };
+        // the estimate is of third order in dt, the displacement of first. It carries the
+        // solves' round-off over trajectory_tol, so the proposal is rounded down to a ladder
+        // of 2^(1/8) steps, and far below the tolerance (a short step, landing on an event),
+        // where it is round-off alone, the proposal of the last step it limited is kept: the
+        // step lengths, and so the trajectory, do not follow the round-off of the solves.
+        let next_dt = if ratio >= 0.01 { ladder(0.9 * dt / ratio.sqrt()) } else { self.next_dt.max(9.0 * dt) };
         if early && ratio > 1.0 {
             return Attempt::Inaccurate(next_dt.max(0.2 * dt));
         }
@@ -1924,4 +1925,9 @@ fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64, level: f64) -
         }
     }
     dt * hi
+}
+
+/// `x` rounded down to the ladder 2^(k/8), k an integer.
+fn ladder(x: f64) -> f64 {
+    ((8.0 * x.log2()).floor() / 8.0).exp2()
 }
