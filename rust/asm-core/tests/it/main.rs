@@ -2,4 +2,3 @@
 mod analytic;
 mod checkpoint;
 mod policies;
-mod prepare;
