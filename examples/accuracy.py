@@ -28,11 +28,14 @@ DEFAULT = asm_rs.accuracy_preset("balanced")
 
 #: name -> changes from the default knobs
 SETTINGS: dict[str, dict[str, float]] = {
-    "tightest": dict(max_step=0.01, max_displacement=0.005, event_tol=1e-12, force_tol=1e-11,
-                     projection_tol=1e-14, solver_tol=1e-15),
+    "tightest": dict(max_step=0.01, trajectory_tol=1e-7, max_displacement=0.005, event_tol=1e-12,
+                     force_tol=1e-11, projection_tol=1e-14, solver_tol=1e-15),
     "exact (preset)": dict(asm_rs.accuracy_preset("exact")),
     "balanced (preset, default)": {},
     "fast (preset)": dict(asm_rs.accuracy_preset("fast")),
+    "trajectory_tol=1e-6": dict(trajectory_tol=1e-6),
+    "trajectory_tol=1e-4": dict(trajectory_tol=1e-4),
+    "trajectory_tol=1e-2": dict(trajectory_tol=1e-2),
     "event_tol=1e-8": dict(event_tol=1e-8),
     "event_tol=1e-6": dict(event_tol=1e-6),
     "force_tol=1e-7": dict(force_tol=1e-7),
