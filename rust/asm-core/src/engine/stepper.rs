@@ -27,7 +27,7 @@ where
         let mut len = vec![l0];
         let mut f_prev = self.fnet.clone();
         for (j, (c, row)) in BS3_STAGES.iter().enumerate() {
-            let pos: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + row.iter().zip(&vel).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w) * dt).collect();
+            let pos: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + weighted(row, &vel, a) * dt).collect();
             let l = l0 + dt * row.iter().zip(kap.iter().zip(&len)).map(|(w, (k, l))| w * k * l).sum::<f64>();
             // δx/L advances exactly by the strain, whatever the dilation
             let bx = LeBox { length: l, offset: (o0 / l0 + c * dt) * l };
@@ -50,8 +50,8 @@ where
             len.push(l);
             f_prev = f;
         }
-        let mut pos1: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + BS3_B.iter().zip(&vel).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w) * dt).collect();
-        let mut du: Vec<Vect<D>> = (0..n).map(|a| BS3_B.iter().zip(&vna).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w) * dt).collect();
+        let mut pos1: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + weighted(&BS3_B, &vel, a) * dt).collect();
+        let mut du: Vec<Vect<D>> = (0..n).map(|a| weighted(&BS3_B, &vna, a) * dt).collect();
         let l1 = l0 + dt * BS3_B.iter().zip(kap.iter().zip(&len)).map(|(w, (k, l))| w * k * l).sum::<f64>();
         let mut bx1 = LeBox { length: l1, offset: (o0 / l0 + dt) * l1 };
         if self.project(&mut pos1, &mut bx1, &net, &mask, &mut du).is_err() {
@@ -92,7 +92,7 @@ where
     pub(super) fn error_ratio(&self, dt: f64, vna: &[Vec<Vect<D>>], kap: &[f64], du: &[Vect<D>]) -> f64 {
         let mut err = 0.0f64;
         for a in 0..du.len() {
-            let e = BS3_E.iter().zip(vna).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w);
+            let e = weighted(&BS3_E, vna, a);
             let shear: f64 = BS3_E_SHEAR.iter().zip(vna).map(|(w, v)| w * v[a][1]).sum();
             err = err.max(dt * (e.norm() + dt * shear.abs()));
         }
@@ -271,4 +271,9 @@ where
 /// `x` rounded down to the ladder 2^(k/8), k an integer.
 fn ladder(x: f64) -> f64 {
     ((8.0 * x.log2()).floor() / 8.0).exp2()
+}
+
+/// Σ_j w_j v_j[a]: particle `a`'s combination of the stages `v` with weights `w`.
+fn weighted<const D: usize>(w: &[f64], v: &[Vec<Vect<D>>], a: usize) -> Vect<D> {
+    w.iter().zip(v).fold(Vect::<D>::zeros(), |s, (w, v)| s + v[a] * *w)
 }
