@@ -63,8 +63,7 @@ where
         let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &f_prev, kap[kap.len() - 1]) else {
             return Attempt::Unsolvable;
         };
-        let vna1 = self.vna_of(&net, &geo1.normals, &f1);
-        vna.push(vna1.clone());
+        vna.push(self.vna_of(&net, &geo1.normals, &f1));
         kap.push(k1);
         let ratio = self.error_ratio(dt, &vna, &kap, &du);
         // the estimate is of third order in dt, the displacement of first. It carries the
@@ -76,6 +75,7 @@ where
         if early && ratio > 1.0 {
             return Attempt::Inaccurate(next_dt.max(0.2 * dt));
         }
+        let vna1 = vna.pop().unwrap();
         Attempt::Done(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du, next_dt })
     }
 
