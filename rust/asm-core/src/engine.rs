@@ -219,7 +219,6 @@ pub const SINGULAR_RESPONSE: f64 = 1e-6;
 /// cubic through both its ends (2D N = 1024 p = 100: 3.04 → 2.38 trial steps per collision,
 /// 0.92 → 0.19 rejected; 3D N = 2000 p = 100: 2.26 → 1.98).
 const LINEAR_AIM: f64 = 0.9;
-/// Accepted steps in a row at the smallest step length before a run fails as stalled.
 /// Bogacki–Shampine stages after the first: (c_j, a_j·), the stage at c_j dt from the start.
 const BS3_STAGES: [(f64, &[f64]); 2] = [(0.5, &[0.5]), (0.75, &[0.0, 0.75])];
 /// Its third-order weights (the fourth stage, at the end, is the next step's first).
@@ -229,6 +228,7 @@ const BS3_E: [f64; 4] = [2.0 / 9.0 - 7.0 / 24.0, 1.0 / 3.0 - 0.25, 4.0 / 9.0 - 1
 /// Σ_j E_j a_jl: the error of the shear advection of the non-affine transverse motion
 /// (in units of dt², against stage l's velocity).
 const BS3_E_SHEAR: [f64; 3] = [1.0 / 72.0, 1.0 / 24.0, -1.0 / 18.0];
+/// Accepted steps in a row at the smallest step length before a run fails as stalled.
 const MAX_FLOOR_STEPS: u64 = 100_000;
 /// Proximal steps allowed per solve before the forces are declared divergent.
 const MAX_PROX: usize = 200;

@@ -442,7 +442,7 @@ impl NMatrix {
                 .expect("symbolic Cholesky of the contact matrix");
             let req = sym
                 .factorize_numeric_llt_scratch::<f64>(Par::Seq, Spec::<LltParams, f64>::default())
-                .or(sym.solve_in_place_scratch::<f64>(1, Par::Seq));
+                .or(sym.solve_in_place_scratch::<f64>(2, Par::Seq));
             self.buffer = Mutex::new(MemBuffer::new(req));
             self.l_values = vec![0.0; sym.len_val()];
             self.symbolic = Some(sym);
@@ -481,15 +481,22 @@ impl NMatrix {
 
     /// Solves in place with the factor (which may be of older values than the current ones).
     pub fn solve_in_place(&self, b: &mut [f64]) {
+        self.solve_columns_in_place(b, 1)
+    }
+
+    /// [`NMatrix::solve_in_place`] for `k` ≤ 2 right-hand sides, column-major in `b`, in one
+    /// pass over the factor (each column's arithmetic as if it were alone).
+    pub fn solve_columns_in_place(&self, b: &mut [f64], k: usize) {
         assert!(self.factor_mask.is_some(), "solve before factor");
+        assert!(k <= 2, "the solve's scratch is sized for two right-hand sides");
         let m = self.pairs.len();
-        if m == 0 {
+        if m == 0 || k == 0 {
             return;
         }
         let sym = self.symbolic.as_ref().unwrap();
         LltRef::new(sym, &self.l_values).solve_in_place_with_conj(
             Conj::No,
-            MatMut::from_column_major_slice_mut(b, m, 1),
+            MatMut::from_column_major_slice_mut(b, m, k),
             Par::Seq,
             MemStack::new(&mut self.buffer.lock().unwrap()),
         );
@@ -520,109 +527,145 @@ impl NMatrix {
 /// Preconditioned conjugate gradients on the current values of `a` (shifted, active rows),
 /// with the factor of `p` (stamp `stamp`) as preconditioner, bordered for the contacts that
 /// differ (see [`Border`], kept in `border` while the factor and the active contacts stay);
-/// `map[c]` is contact c's index in `p`, or `usize::MAX`. Starts from `x0` (zero without it).
-/// Replaces `b` by the solution and returns the iterations, or leaves it and returns `None`
-/// when the residual does not fall below `tol |b|` in [`PCG_MAX_ITER`] iterations.
+/// `map[c]` is contact c's index in `p`, or `usize::MAX`. For each right-hand side `bs[i]`
+/// (at most two), a recurrence of its own from `x0s[i]` (zero without it): the same
+/// arithmetic as alone, but the preconditioner is applied to the columns still iterating in
+/// one pass over the factor. Replaces each `bs[i]` by its solution and gives its iterations,
+/// or leaves it and gives `None` when the residual does not fall below `tol |b|` in
+/// [`PCG_MAX_ITER`] iterations.
 #[allow(clippy::too_many_arguments)]
-fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, b: &mut [f64], x0: Option<&[f64]>, tol: Tol, counts: &mut SolveCounts) -> Option<usize> {
+fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol, counts: &mut SolveCounts) -> Vec<Option<usize>> {
     let m = a.dim();
-    let pmask = p.factor_mask.as_ref()?;
+    let k = bs.len();
+    let Some(pmask) = p.factor_mask.as_ref() else {
+        return vec![None; k];
+    };
     let act: Vec<usize> = (0..m).filter(|&c| a.active[c]).collect();
     let dot = |u: &[f64], v: &[f64]| -> f64 { act.iter().map(|&c| u[c] * v[c]).sum() };
-    let bn = dot(b, b).sqrt();
-    if bn == 0.0 {
-        return Some(0);
+    let mut out: Vec<Option<Option<usize>>> = vec![None; k];
+    let mut stop = vec![0.0; k];
+    let mut x = vec![vec![0.0; m]; k];
+    let mut r: Vec<Vec<f64>> = bs.iter().map(|b| b.to_vec()).collect();
+    let mut z = vec![vec![0.0; m]; k];
+    let mut q = vec![0.0; m];
+    for i in 0..k {
+        let bn = dot(&bs[i], &bs[i]).sqrt();
+        if bn == 0.0 {
+            out[i] = Some(Some(0));
+            continue;
+        }
+        if x0s[i].is_none() && bn <= tol.abs {
+            act.iter().for_each(|&c| bs[i][c] = 0.0);
+            out[i] = Some(Some(0));
+            continue;
+        }
+        stop[i] = (tol.rel * bn).max(tol.abs);
+        if let Some(x0) = x0s[i] {
+            for &c in &act {
+                x[i][c] = x0[c];
+            }
+            a.mul(&x[i], &mut q);
+            for &c in &act {
+                r[i][c] -= q[c] + a.shift * x[i][c];
+            }
+            if dot(&r[i], &r[i]).sqrt() <= stop[i] {
+                bs[i].copy_from_slice(&x[i]);
+                out[i] = Some(Some(0));
+            }
+        }
     }
-    if x0.is_none() && bn <= tol.abs {
-        act.iter().for_each(|&c| b[c] = 0.0);
-        return Some(0);
+    let mut cols: Vec<usize> = (0..k).filter(|&i| out[i].is_none()).collect();
+    if cols.is_empty() {
+        return out.into_iter().map(Option::unwrap).collect();
     }
-    let stop = (tol.rel * bn).max(tol.abs);
     if !border.as_ref().is_some_and(|x| x.matches(a, stamp)) {
         *border = Some(Border::new(a, p, map, stamp, border.take(), counts));
     }
     let bd = border.as_ref().unwrap();
-    let mut work = vec![0.0; p.dim()];
+    let pd = p.dim();
+    let mut work = vec![0.0; pd * k];
     let mut xw = vec![0.0; bd.new.len()];
-    let mut precond = |r: &[f64], z: &mut [f64], counts: &mut SolveCounts| {
+    // z = P⁻¹ r for the columns `cols` of `rs` into the same columns of `zs`
+    let mut precond = |cols: &[usize], rs: &[Vec<f64>], zs: &mut [Vec<f64>], counts: &mut SolveCounts| {
+        let work = &mut work[..pd * cols.len()];
         work.iter_mut().for_each(|w| *w = 0.0);
-        for &c in &act {
-            let t = map[c];
-            if t != usize::MAX && pmask[t] {
-                work[t] = r[c];
+        for (w, &i) in work.chunks_mut(pd.max(1)).zip(cols) {
+            let r = &rs[i];
+            for &c in &act {
+                let t = map[c];
+                if t != usize::MAX && pmask[t] {
+                    w[t] = r[c];
+                }
             }
         }
-        p.solve_in_place(&mut work);
-        counts.solves += 1;
-        if bd.ok {
-            bd.eliminate(&mut work);
-            let nw = bd.new.len();
-            for (w, &c) in bd.new.iter().enumerate() {
-                xw[w] = r[c] - bd.rows[w].iter().map(|&(t, v)| v * work[t]).sum::<f64>();
+        p.solve_columns_in_place(work, cols.len());
+        counts.solves += cols.len() as u64;
+        for (w, &i) in work.chunks_mut(pd.max(1)).zip(cols) {
+            let (r, z) = (&rs[i], &mut zs[i]);
+            if bd.ok {
+                bd.eliminate(w);
+                let nw = bd.new.len();
+                for (v, &c) in bd.new.iter().enumerate() {
+                    xw[v] = r[c] - bd.rows[v].iter().map(|&(t, x)| x * w[t]).sum::<f64>();
+                }
+                dense_cholesky_solve(&bd.s, nw, &mut xw);
+                for (y, xv) in bd.y.iter().zip(&xw) {
+                    w.iter_mut().zip(y).for_each(|(x, y)| *x -= xv * y);
+                }
             }
-            dense_cholesky_solve(&bd.s, nw, &mut xw);
-            for (y, xv) in bd.y.iter().zip(&xw) {
-                work.iter_mut().zip(y).for_each(|(x, y)| *x -= xv * y);
+            for &c in &act {
+                let t = map[c];
+                z[c] = if t != usize::MAX && pmask[t] { w[t] } else { r[c] / a.diag(c) };
             }
-        }
-        for &c in &act {
-            let t = map[c];
-            z[c] = if t != usize::MAX && pmask[t] { work[t] } else { r[c] / a.diag(c) };
-        }
-        if bd.ok {
-            for (w, &c) in bd.new.iter().enumerate() {
-                z[c] = xw[w];
+            if bd.ok {
+                for (v, &c) in bd.new.iter().enumerate() {
+                    z[c] = xw[v];
+                }
             }
         }
     };
-    let mut x = vec![0.0; m];
-    let mut r = b.to_vec();
-    let mut z = vec![0.0; m];
-    let mut q = vec![0.0; m];
-    if let Some(x0) = x0 {
-        for &c in &act {
-            x[c] = x0[c];
-        }
-        a.mul(&x, &mut q);
-        for &c in &act {
-            r[c] -= q[c] + a.shift * x[c];
-        }
-        if dot(&r, &r).sqrt() <= stop {
-            b.copy_from_slice(&x);
-            return Some(0);
-        }
-    }
-    precond(&r, &mut z, counts);
+    precond(&cols, &r, &mut z, counts);
     let mut d = z.clone();
-    let mut rz = dot(&r, &z);
+    let mut rz: Vec<f64> = (0..k).map(|i| dot(&r[i], &z[i])).collect();
     for it in 1..=PCG_MAX_ITER {
-        counts.pcg_iterations += 1;
-        a.mul(&d, &mut q);
-        for &c in &act {
-            q[c] += a.shift * d[c];
+        for &i in &cols {
+            let (x, r, d) = (&mut x[i], &mut r[i], &d[i]);
+            counts.pcg_iterations += 1;
+            a.mul(d, &mut q);
+            for &c in &act {
+                q[c] += a.shift * d[c];
+            }
+            let dq = dot(d, &q);
+            if !(dq > 0.0 && rz[i] > 0.0) {
+                out[i] = Some(None);
+                continue;
+            }
+            let alpha = rz[i] / dq;
+            for &c in &act {
+                x[c] += alpha * d[c];
+                r[c] -= alpha * q[c];
+            }
+            if dot(r, r).sqrt() <= stop[i] {
+                bs[i].copy_from_slice(x);
+                out[i] = Some(Some(it));
+            }
         }
-        let dq = dot(&d, &q);
-        if !(dq > 0.0 && rz > 0.0) {
-            return None;
+        cols.retain(|&i| out[i].is_none());
+        if cols.is_empty() {
+            break;
         }
-        let alpha = rz / dq;
-        for &c in &act {
-            x[c] += alpha * d[c];
-            r[c] -= alpha * q[c];
-        }
-        if dot(&r, &r).sqrt() <= stop {
-            b.copy_from_slice(&x);
-            return Some(it);
-        }
-        precond(&r, &mut z, counts);
-        let rz_new = dot(&r, &z);
-        let beta = rz_new / rz;
-        rz = rz_new;
-        for &c in &act {
-            d[c] = z[c] + beta * d[c];
+        precond(&cols, &r, &mut z, counts);
+        for &i in &cols {
+            let (d, z) = (&mut d[i], &z[i]);
+            let rz_new = dot(&r[i], z);
+            let beta = rz_new / rz[i];
+            rz[i] = rz_new;
+            for &c in &act {
+                d[c] = z[c] + beta * d[c];
+            }
         }
     }
-    None
+    out.into_iter().map(|o| o.flatten()).collect()
 }
 
 /// The order of the contacts `pairs` that follows `order` of the pattern `other` (both
@@ -804,10 +847,17 @@ impl Factors {
     /// PCG on matrix `j` with the latest factor (bordered): the iterations, or `None` (and
     /// `b` unchanged) when there is no factor or PCG does not converge.
     fn pcg_latest(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) -> Option<usize> {
-        let k = self.latest()?;
+        self.pcg_latest_columns(j, &mut [b], &[x0], tol)[0]
+    }
+
+    /// [`Factors::pcg_latest`] for several right-hand sides at once (see [`pcg`]).
+    fn pcg_latest_columns(&mut self, j: usize, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol) -> Vec<Option<usize>> {
+        let Some(k) = self.latest() else {
+            return vec![None; bs.len()];
+        };
         let (a, p) = (&self.entries[j].m, &self.entries[k].m);
         let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
-        pcg(a, p, self.entries[k].stamp, &map, &mut self.border, b, x0, tol, &mut self.counts)
+        pcg(a, p, self.entries[k].stamp, &map, &mut self.border, bs, x0s, tol, &mut self.counts)
     }
 
     /// A factor of the current values of matrix `j` for `Pcg`. If `j`'s pattern has not been
@@ -885,7 +935,7 @@ impl Factors {
                 let map = index_map(a.pairs(), p.pairs());
                 // its own border, so that the next solves set theirs up as they would without
                 let mut border = a.aside_border.take();
-                let ok = pcg(a, p, self.entries[k].stamp, &map, &mut border, b, None, tol, &mut self.counts).is_some();
+                let ok = pcg(a, p, self.entries[k].stamp, &map, &mut border, &mut [b], &[None], tol, &mut self.counts)[0].is_some();
                 a.aside_border = border;
                 if ok {
                     return;
@@ -921,6 +971,59 @@ impl Factors {
     /// $y = N x$ for matrix `j` (unshifted).
     pub fn mul(&self, j: usize, x: &[f64], y: &mut [f64]) {
         self.entries[j].m.mul(x, y);
+    }
+
+    /// [`Factors::solve`] of `b` and [`Factors::solve_r`] of `r` together: when both need a
+    /// solve, they share every pass over the factor (the direct solve, or each application
+    /// of PCG's preconditioner), each column's arithmetic as if it were alone.
+    pub fn solve_with_r(&mut self, j: usize, b: &mut [f64], r: &[f64], tol: Tol) -> Vec<f64> {
+        if self.entries[j].w_current {
+            self.solve(j, b, tol);
+            return self.entries[j].w.clone();
+        }
+        let mut w = r.to_vec();
+        let last = std::mem::take(&mut self.entries[j].w);
+        let x0 = (last.len() == r.len()).then_some(&last[..]);
+        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
+            let before = self.counts;
+            let its = self.pcg_latest_columns(j, &mut [&mut *b, &mut w], &[None, x0], tol);
+            if let [Some(ib), Some(iw)] = its[..] {
+                // the restart rule of `solve_from`, once per solve
+                let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
+                self.since_flops += self.setup_flops(before, iteration);
+                let mut refresh = false;
+                for it in [ib, iw] {
+                    let cost = it as f64 * iteration;
+                    self.since_flops += cost;
+                    self.since_solves += 1;
+                    refresh |= cost * self.since_solves as f64 > self.since_flops;
+                }
+                if refresh {
+                    self.refresh(j);
+                }
+            } else {
+                // either did not converge: each on its own, as `solve_from` does
+                if its[0].is_none() {
+                    self.solve_from(j, b, None, tol);
+                }
+                if its[1].is_none() {
+                    self.solve_from(j, &mut w, x0, tol);
+                }
+            }
+        } else {
+            if !self.entries[j].m.is_factored() {
+                self.factorize(j);
+            }
+            let m = b.len();
+            let mut both = [&b[..], &w[..]].concat();
+            self.entries[j].m.solve_columns_in_place(&mut both, 2);
+            self.counts.solves += 2;
+            b.copy_from_slice(&both[..m]);
+            w.copy_from_slice(&both[m..]);
+        }
+        self.entries[j].w = w.clone();
+        self.entries[j].w_current = true;
+        w
     }
 
     /// $(N + \rho I)^{-1} r$ for matrix `j`, computed once per assembly.
@@ -1015,7 +1118,7 @@ mod tests {
         let b0: Vec<f64> = (0..other.len()).map(|c| if mask[c] { 1.0 + c as f64 } else { 0.0 }).collect();
         let mut b = b0.clone();
         let (mut border, mut counts) = (None, SolveCounts::default());
-        let it = pcg(&a, &p, 1, &map, &mut border, &mut b, None, Tol::REL, &mut counts).unwrap();
+        let it = pcg(&a, &p, 1, &map, &mut border, &mut [&mut b], &[None], Tol::REL, &mut counts)[0].unwrap();
         assert_eq!(it, 1, "bordered factor not exact");
         let bd = border.as_ref().unwrap();
         assert!(bd.ok && bd.removed.len() == 1 && bd.new.len() == 1, "ok {} removed {:?} new {:?}", bd.ok, bd.removed, bd.new);
@@ -1027,6 +1130,47 @@ mod tests {
         for (r, &c) in act.iter().enumerate() {
             let y: f64 = act.iter().enumerate().map(|(k, &c2)| (dense[r][k] + if r == k { 1e-12 } else { 0.0 }) * b[c2]).sum();
             assert!((y - b0[c]).abs() < 1e-10 * b0[c].abs(), "row {c}: {y} vs {}", b0[c]);
+        }
+    }
+
+    #[test]
+    fn two_columns_at_once_are_each_solved_as_alone() {
+        // fewer contacts than degrees of freedom (N regular); a stale preconditioner (other
+        // normals), so that PCG iterates; and a guess for one
+        // column only, so that the two converge at different iterations
+        let pairs: Vec<(u32, u32)> = (0..31u32).flat_map(|i| [(i, (i + 1) % 31), (i, (i + 5) % 31)]).filter(|&(i, k)| k == (i + 1) % 31 || i % 2 == 0).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+        let m = pairs.len();
+        let normals_at = |phase: f64| -> Vec<f64> { (0..m).flat_map(|c| { let t = 0.7 * c as f64 + phase * (c as f64).sin(); [t.cos(), t.sin()] }).collect() };
+        let all = vec![true; m];
+        let mut p = NMatrix::new(&pairs, 31);
+        p.factor(&normals_at(0.0), 2, &all, 1e-12);
+        let mut a = NMatrix::new(&pairs, 31);
+        a.assemble(&normals_at(0.05), 2, &all, 1e-12);
+        let map: Vec<usize> = (0..m).collect();
+        let b1: Vec<f64> = (0..m).map(|c| (c as f64).sin() + 2.0).collect();
+        let b2: Vec<f64> = (0..m).map(|c| (c as f64 * 0.3).cos()).collect();
+        let alone = |b: &[f64], x0: Option<&[f64]>| {
+            let (mut border, mut counts) = (None, SolveCounts::default());
+            let mut x = b.to_vec();
+            let it = pcg(&a, &p, 1, &map, &mut border, &mut [&mut x], &[x0], Tol::REL, &mut counts)[0].unwrap();
+            (x, it)
+        };
+        let guess: Vec<f64> = alone(&b2, None).0.iter().enumerate().map(|(c, v)| v * (1.0 + 1e-6 * (c as f64).sin())).collect();
+        let ((x1, i1), (x2, i2)) = (alone(&b1, None), alone(&b2, Some(&guess)));
+        assert!(i1 > 2 && i1 != i2, "iterations {i1} {i2}");
+        let (mut y1, mut y2) = (b1.clone(), b2.clone());
+        let (mut border, mut counts) = (None, SolveCounts::default());
+        let its = pcg(&a, &p, 1, &map, &mut border, &mut [&mut y1, &mut y2], &[None, Some(&guess)], Tol::REL, &mut counts);
+        assert_eq!(its, vec![Some(i1), Some(i2)]);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&y1), bits(&x1));
+        assert_eq!(bits(&y2), bits(&x2));
+        // and each is the solution
+        for (x, b) in [(&y1, &b1), (&y2, &b2)] {
+            let mut ax = vec![0.0; m];
+            a.mul(x, &mut ax);
+            let res = ax.iter().zip(x).zip(b).map(|((ax, x), b)| (ax + 1e-12 * x - b).abs()).fold(0.0, f64::max);
+            assert!(res < 1e-10, "residual {res}");
         }
     }
 

@@ -35,13 +35,14 @@ where
         let mut u: Vec<f64> = (0..m)
             .map(|x| if mask[x] { -geo.gamma[x] - kc * geo.r[x] - nc[x] } else { 0.0 })
             .collect();
-        self.lin.solve(j, &mut u, Tol::REL);
         let Some((target, kmax)) = pressure else {
+            self.lin.solve(j, &mut u, Tol::REL);
             let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] } else { 0.0 }).collect();
             return (z, 0.0);
         };
+        // u and w = (N + ρI)⁻¹ r share the passes over the factor
         let rm: Vec<f64> = (0..m).map(|x| if mask[x] { geo.r[x] } else { 0.0 }).collect();
-        let w = self.lin.solve_r(j, &rm, Tol::REL);
+        let w = self.lin.solve_with_r(j, &mut u, &rm, Tol::REL);
         let dot = |a: &[f64]| -> f64 { (0..m).filter(|&x| mask[x]).map(|x| geo.r[x] * a[x]).sum() };
         let mut dk = (dot(&cm) + dot(&u) - target * D as f64 * volume) / dot(&w);
         let mut kappa = kc + dk;
