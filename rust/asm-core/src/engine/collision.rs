@@ -50,15 +50,20 @@ where
         x
     }
 
-    /// Projects the current contacts onto touching distance and re-solves on the same network.
+    /// Projects the current contacts onto touching distance and, if that moved them, re-solves
+    /// on the same network.
     pub(super) fn settle(&mut self) -> Result<()> {
         let mut pos = std::mem::take(&mut self.pos);
         let mut du = vec![Vect::<D>::zeros(); pos.len()];
         let (net, mask) = (self.net.clone(), self.mask.clone());
         let mut bx = self.bx;
-        self.project(&mut pos, &mut bx, &net, &mask, &mut du)?;
+        let moved = self.project(&mut pos, &mut bx, &net, &mask, &mut du)?;
         self.pos = pos;
         self.bx = bx;
+        if !moved {
+            // the LCP's forces are of these very positions
+            return Ok(());
+        }
         self.epoch += 1;
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);

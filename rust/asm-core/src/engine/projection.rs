@@ -11,10 +11,10 @@ where
     /// the box dilation ε is a degree of freedom too (it changes each gap by $\varepsilon r_c$):
     /// the minimum-norm step of both solves $(N + r r^\top / |r|^2)\lambda = -h$, so that a
     /// rigid loop through the box, whose gaps particle moves alone cannot close, is closed by
-    /// the box.
-    pub(super) fn project(&mut self, pos: &mut [Vect<D>], bx: &mut LeBox, net: &[(u32, u32)], mask: &[bool], du: &mut [Vect<D>]) -> Result<()> {
+    /// the box. Returns whether anything moved (false: every gap was within tolerance).
+    pub(super) fn project(&mut self, pos: &mut [Vect<D>], bx: &mut LeBox, net: &[(u32, u32)], mask: &[bool], du: &mut [Vect<D>]) -> Result<bool> {
         if !mask.iter().any(|&a| a) {
-            return Ok(());
+            return Ok(false);
         }
         let dilates = matches!(self.ensemble, Ensemble::Pressure { .. });
         let tol = self.acc.projection_tol * self.mean_diameter;
@@ -23,7 +23,7 @@ where
             let geo = self.geometry(pos, *bx, net);
             hmax = (0..net.len()).filter(|&c| mask[c]).fold(0.0f64, |a, c| a.max(geo.gap[c].abs()));
             if hmax <= tol {
-                return Ok(());
+                return Ok(it > 0);
             }
             let masked = |v: &[f64], sign: f64| -> Vec<f64> { (0..net.len()).map(|c| if mask[c] { sign * v[c] } else { 0.0 }).collect() };
             let mut lam = masked(&geo.gap, -1.0);
@@ -73,7 +73,7 @@ where
             }
         }
         if hmax <= tol.max(1e-12 * self.mean_diameter) {
-            return Ok(());
+            return Ok(true);
         }
         Err(AsmError::Numerical {
             strain: self.strain,
