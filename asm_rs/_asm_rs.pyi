@@ -30,6 +30,7 @@ class _Simulation:
         seed: int,
         max_compression_rate: float,
         equilibration_strain: float,
+        start: str,
         accuracy: dict[str, object] | None = None,
     ) -> _Simulation: ...
     def run(self, strain: float) -> None: ...

@@ -17,6 +17,7 @@ __all__ = ["Simulation", "Accuracy"]
 
 Ensemble = Literal["volume", "pressure"]
 Sizes = Literal["monodisperse", "bidisperse", "polydisperse"]
+Start = Literal["compression", "near_jamming"]
 
 
 Solver = Literal["refactor", "reuse", "pcg"]
@@ -158,14 +159,23 @@ class Simulation:
         seed: int,
         max_compression_rate: float = 0.1,
         equilibration_strain: float = 1.0,
+        start: Start = "compression",
         accuracy: Accuracy | Preset | None = None,
         solver: Solver | None = None,
     ) -> Simulation:
         """A sheared steady state prepared from a seeded random start (a packing without
         overlaps below jamming, relaxed by FIRE on soft overlaps; random sequential addition
-        for a dilute ``phi``): compressed under shear at a bounded rate to ``pressure`` (the run then stays at constant pressure) or
-        to ``phi`` (then constant volume), then sheared by ``equilibration_strain``. The result
-        has strain 0 and an empty event log. Same seed and build give the same state."""
+        for a dilute ``phi``): compressed under shear at a bounded rate to ``pressure`` (the
+        run then stays at constant pressure) or to ``phi`` (then constant volume), then
+        sheared by ``equilibration_strain``. The result has strain 0 and an empty event log.
+        Same seed and build give the same state.
+
+        ``start="near_jamming"`` (pressure targets): the soft packing is first compressed
+        towards jamming by FIRE and its pairs within 0.01 diameters of touching are closed
+        by projection, so that they start as contacts instead of closing one collision at a
+        time (3D N = 2000: minutes instead of hours). That state is denser than one
+        compressed to the same pressure: the equilibration approaches the steady state from
+        above in φ. A target below this start's pressure falls back on the compression."""
         if dim not in (2, 3):
             raise InputError(f"invalid dim = {dim!r}: allowed is 2 or 3")
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
@@ -185,6 +195,7 @@ class Simulation:
                 int(seed),
                 _finite_number(max_compression_rate, "max_compression_rate"),
                 _finite_number(equilibration_strain, "equilibration_strain"),
+                start,
                 _accuracy(accuracy, solver),
             )
         )

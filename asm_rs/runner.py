@@ -530,6 +530,7 @@ def _prepare_random(scene: Scene) -> Simulation:
         seed=s.seed,
         max_compression_rate=e.max_compression_rate,
         equilibration_strain=scene.prepare.equilibration_strain,
+        start=scene.prepare.start,
         accuracy=dict(vars(scene.accuracy)),  # type: ignore[arg-type]
     )
 

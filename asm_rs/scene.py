@@ -115,6 +115,10 @@ class Prepare:
     #: then sheared until at least this many more collisions, if set (a correlation time
     #: near jamming is a number of collisions rather than a strain, which goes like 1/p)
     equilibration_collisions: int | None = None
+    #: how a pressure target is approached from the random start (``Simulation.prepare``):
+    #: compressed under shear from below, or from a soft packing near jamming with its near
+    #: contacts closed (minutes instead of hours in 3D; approaches the steady state from above)
+    start: Literal["compression", "near_jamming"] = "compression"
 
     _checks = {
         "equilibration_strain": (_nonneg, "a finite number >= 0"),

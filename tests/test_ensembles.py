@@ -144,3 +144,21 @@ def test_pressure_ensemble_single_contact_analytic(p_target):
         np.testing.assert_allclose(
             s["velocities"], dense.affine_velocity(s["positions"], s["kappa"]) + s["nonaffine"], atol=1e-12
         )
+
+
+@pytest.mark.parametrize("dim, n", [(2, 128), (3, 64)])
+def test_near_jamming_start_is_an_exact_state_at_the_target(dim, n):
+    """``start="near_jamming"``: at p* from the first state, and every sampled state exact
+    against the dense reference while it is sheared. The seeds are ones whose start is
+    kept (it is not the compression's state)."""
+    from checks import assert_physical
+
+    kw = dict(dim=dim, n=n, pressure=100.0, seed=3, equilibration_strain=0.0)
+    sim = asm_rs.Simulation.prepare(start="near_jamming", **kw)
+    compressed = asm_rs.Simulation.prepare(**kw)
+    assert sim.packing_fraction != compressed.packing_fraction
+    for _ in range(3):
+        s = assert_physical(sim)
+        assert abs(s["pressure"] - 100.0) <= 1e-8 * 100.0
+        sim.run(0.005)
+    assert len(sim.events()) > 0

@@ -112,3 +112,7 @@ def test_positions_of_a_wrong_dtype(bad):
                                         ({"trajectory_tol": 0.5}, "trajectory_tol"), ({"trajectory_tol": 0.0}, "trajectory_tol")])
 def test_accuracy_values_of_a_wrong_type(acc, field):
     raises_naming(field, asm_rs.Simulation.from_state, GOOD_R, GOOD_A, L, accuracy=acc)
+
+
+def test_prepare_bad_start():
+    raises_naming("start", asm_rs.Simulation.prepare, dim=2, n=16, pressure=10.0, seed=0, start="jammed")

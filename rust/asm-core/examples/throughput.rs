@@ -1,20 +1,22 @@
 //! Prepares a state, then shears copies of it with every solver policy, side by side, printing
 //! the preparation time and collisions per second of each.
-//! `cargo run --release -p asm-core --example throughput -- DIM N P STRAIN [SEED] [MAX_COMPRESSION_RATE] [POLICIES]`
-//! (POLICIES: comma-separated, default `refactor,reuse,pcg`).
+//! `cargo run --release -p asm-core --example throughput -- DIM N P STRAIN [SEED] [MAX_COMPRESSION_RATE] [POLICIES] [START]`
+//! (POLICIES: comma-separated, default `refactor,reuse,pcg`; START: the preparation's
+//! `compression`, the default, or `near_jamming`).
 //!
 //! A prepared state is recorded in `rust/asm-core/benches/states/` and read from there when
 //! it exists (its contacts and forces are then solved afresh from the positions).
-use asm_core::{prepare, Configuration, Ensemble, PrepareParams, Simulation, SolverPolicy, Sizes, Target};
+use asm_core::{prepare, Configuration, Ensemble, PrepareParams, Simulation, SolverPolicy, Sizes, Start, Target};
 use std::path::PathBuf;
 use std::time::Instant;
 
 /// Where the state prepared for these parameters is recorded.
-fn state_path(d: usize, n: usize, p: f64, seed: u64) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("benches/states/{d}d_n{n}_p{p}_seed{seed}.txt"))
+fn state_path(d: usize, n: usize, p: f64, seed: u64, start: Start) -> PathBuf {
+    let tag = if start == Start::Compression { String::new() } else { format!("_{}", start.name()) };
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("benches/states/{d}d_n{n}_p{p}_seed{seed}{tag}.txt"))
 }
 
-fn go<const D: usize>(n: usize, p: f64, strain: f64, seed: u64, rate: f64, policies: &[SolverPolicy])
+fn go<const D: usize>(n: usize, p: f64, strain: f64, seed: u64, rate: f64, policies: &[SolverPolicy], start: Start)
 where
     asm_core::Dim<D>: asm_core::BroadPhase,
 {
@@ -26,9 +28,10 @@ where
         // as examples/bench.py: 2D states sheared a little after the compression
         equilibration_strain: if D == 2 { 0.05 } else { 0.0 },
         max_compression_rate: rate,
+        start,
         ..PrepareParams::default()
     };
-    let path = state_path(D, n, p, seed);
+    let path = state_path(D, n, p, seed, start);
     let t0 = Instant::now();
     let mut sim: Simulation<D> = if let Ok(text) = std::fs::read_to_string(&path) {
         let c = Configuration::<D>::from_text(&text).expect("recorded state");
@@ -87,9 +90,10 @@ fn main() {
         .split(',')
         .map(|s| SolverPolicy::from_name(s).expect("policy: refactor, reuse or pcg"))
         .collect();
+    let start = a.get(8).map_or(Start::Compression, |s| Start::from_name(s).expect("START: compression or near_jamming"));
     match dim {
-        2 => go::<2>(n, p, strain, seed, rate, &policies),
-        3 => go::<3>(n, p, strain, seed, rate, &policies),
+        2 => go::<2>(n, p, strain, seed, rate, &policies, start),
+        3 => go::<3>(n, p, strain, seed, rate, &policies, start),
         _ => panic!("DIM must be 2 or 3"),
     }
 }

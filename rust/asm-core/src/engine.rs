@@ -358,6 +358,47 @@ where
         Ok(sim)
     }
 
+    /// [`Simulation::from_state`] for a preparation: the pairs within `close` mean diameters
+    /// of touching are first brought to touching by the Gauss–Newton projection of the
+    /// trajectory (dilating the box at constant pressure), so that they start as contact
+    /// candidates instead of closing one collision at a time. Pairs the projection pushes into
+    /// overlap join them; when the projection cannot hold the set (an over-constrained one),
+    /// `close` is halved. The offset is 0. Pairs of the set that the exact LCP leaves without
+    /// force stay touching: most separate at once, but one whose normal velocity is zero too
+    /// (inside a rigid cluster) stays touching without being a contact, a degenerate state
+    /// that a trajectory reaches with probability zero.
+    pub fn from_near_contacts(positions: Vec<[f64; D]>, radii: Vec<f64>, box_length: f64, ensemble: Ensemble, accuracy: Accuracy, close: f64) -> Result<Self> {
+        let mut close = close;
+        while close > 1e-6 {
+            let mut sim = Self::from_state_unsolved(positions.clone(), radii.clone(), box_length, 0.0, ensemble, accuracy)?;
+            sim.rebuild_neighbours();
+            let pairs = sim.nlist.pairs.clone();
+            let gap = |sim: &Self, pos: &[Vect<D>], bx: LeBox| sim.geometry(pos, bx, &pairs).gap;
+            let h0 = gap(&sim, &sim.pos, sim.bx);
+            let mut net: Vec<(u32, u32)> = pairs.iter().zip(&h0).filter(|&(_, &h)| h <= close * sim.mean_diameter).map(|(p, _)| *p).collect();
+            let (mut pos, mut bx) = (sim.pos.clone(), sim.bx);
+            for _ in 0..4 {
+                let mask = vec![true; net.len()];
+                let mut du = vec![Vect::<D>::zeros(); pos.len()];
+                if sim.project(&mut pos, &mut bx, &net, &mask, &mut du).is_err() {
+                    break;
+                }
+                let h = gap(&sim, &pos, bx);
+                let tol = -1e-9 * sim.mean_diameter;
+                let extra: Vec<(u32, u32)> = pairs.iter().zip(&h).filter(|&(p, &h)| h < tol && net.binary_search(p).is_err()).map(|(p, _)| *p).collect();
+                if extra.is_empty() {
+                    pos.iter_mut().for_each(|p| Self::wrap(bx, p));
+                    let pos = pos.iter().map(|p| std::array::from_fn(|a| p[a])).collect();
+                    return Self::from_state(pos, radii, bx.length, bx.offset, ensemble, accuracy);
+                }
+                net.extend(extra);
+                net.sort_unstable();
+            }
+            close *= 0.5;
+        }
+        Self::from_state(positions, radii, box_length, 0.0, ensemble, accuracy)
+    }
+
     /// The validated configuration with no contacts and nothing solved.
     fn from_state_unsolved(
         positions: Vec<[f64; D]>,

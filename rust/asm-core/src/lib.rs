@@ -18,6 +18,6 @@ pub use engine::{Event, EventKind, SavedState, Simulation, Stats, SINGULAR_RESPO
 pub use observe::{rattlers, Fields, Observe, PreState};
 pub use error::{AsmError, Result};
 pub use params::{Accuracy, Ensemble};
-pub use prepare::{prepare, prepare_from, PrepareParams, Sizes, Target};
+pub use prepare::{prepare, prepare_from, PrepareParams, Sizes, Start, Target};
 pub use record::Configuration;
 pub use solver::SolverPolicy;

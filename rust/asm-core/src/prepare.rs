@@ -55,8 +55,41 @@ pub struct PrepareParams {
     pub max_compression_rate: f64,
     /// Strain sheared at the target before the state is returned.
     pub equilibration_strain: f64,
+    /// How a pressure target is approached from the soft start.
+    pub start: Start,
     /// Accuracy knobs.
     pub accuracy: Accuracy,
+}
+
+/// How [`prepare`] approaches a pressure target from its soft start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Start {
+    /// Compressed under shear by the ASM itself at the capped rate, from φ = 0.80 (2D) or
+    /// 0.58 (3D): the target is approached from below, one collision at a time.
+    #[default]
+    Compression,
+    /// The soft packing first compressed towards jamming by FIRE and its near contacts closed
+    /// (see [`Simulation::from_near_contacts`]): 3D N = 2000 at p = 100 or 1000 in about a
+    /// minute instead of half an hour to hours. The state is denser and more connected than a
+    /// compressed one at the same p, so the equilibration approaches the steady state from
+    /// above in φ. Falls back on the compression when that start is denser than the target
+    /// (the pressure constraint would dilate it, κ > 0).
+    NearJamming,
+}
+
+impl Start {
+    /// The scene's and the Python API's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Start::Compression => "compression",
+            Start::NearJamming => "near_jamming",
+        }
+    }
+
+    /// The start of a name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        [Start::Compression, Start::NearJamming].into_iter().find(|s| s.name() == name)
+    }
 }
 
 impl Default for PrepareParams {
@@ -68,6 +101,7 @@ impl Default for PrepareParams {
             seed: 0,
             max_compression_rate: 0.1,
             equilibration_strain: 1.0,
+            start: Start::Compression,
             accuracy: Accuracy::default(),
         }
     }
@@ -179,22 +213,17 @@ fn random_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> 
     Some((pos, l))
 }
 
-/// A dense start without overlaps: uniformly random centres at packing fraction `phi`,
-/// relaxed by FIRE (Bitzek et al. 2006) on the harmonic overlap energy until no pair overlaps.
-/// Below jamming the energy vanishes in finitely many steps; if it does not within the
-/// iteration budget, the configuration is expanded by 1 % and relaxed again. Returns the
-/// positions, the box side and the packing fraction reached.
-fn soft_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> (Vec<[f64; D]>, f64, f64)
+/// Relaxes `x` (flat, D per particle, in a periodic cube of side `l`) by FIRE (Bitzek et al.
+/// 2006) on the harmonic overlap energy until no pair overlaps, within `budget` iterations.
+/// Below jamming the energy vanishes in finitely many steps. Returns whether it did.
+fn relax<const D: usize>(x: &mut [f64], l: f64, radii: &[f64], budget: usize) -> bool
 where
     Dim<D>: BroadPhase,
 {
     let n = radii.len();
-    let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
     let dmean = 2.0 * radii.iter().sum::<f64>() / n as f64;
-    let mut l = (vol / phi).powf(1.0 / D as f64);
-    let mut x: Vec<f64> = (0..n * D).map(|_| rng.random::<f64>() * l).collect();
     let margin = 0.3 * dmean;
-    let forces = |x: &[f64], l: f64, pairs: &[(u32, u32)], f: &mut [f64]| -> bool {
+    let forces = |x: &[f64], pairs: &[(u32, u32)], f: &mut [f64]| -> bool {
         f.iter_mut().for_each(|v| *v = 0.0);
         let mut overlap = false;
         for &(i, k) in pairs {
@@ -219,58 +248,119 @@ where
     };
     let mut f = vec![0.0; n * D];
     let mut v = vec![0.0; n * D];
-    loop {
-        let bx = LeBox { length: l, offset: 0.0 };
-        let mut pairs = Dim::<D>::candidate_pairs_cells(&x, radii, margin, bx);
-        let mut moved = vec![0.0f64; n];
-        let (mut dt, dt_max, mut alpha, mut n_pos) = (0.05 * dmean, 0.5 * dmean, 0.1, 0usize);
-        v.iter_mut().for_each(|a| *a = 0.0);
-        let mut overlap = forces(&x, l, &pairs, &mut f);
-        for _ in 0..200_000 {
-            if !overlap {
-                return (x.chunks(D).map(|c| std::array::from_fn(|a| c[a])).collect(), l, vol / l.powi(D as i32));
-            }
-            // semi-implicit Euler with a bounded displacement
-            for a in 0..n * D {
-                v[a] += f[a] * dt;
-            }
-            let mut rebuild = false;
-            for i in 0..n {
-                let step = (0..D).map(|a| (v[i * D + a] * dt).powi(2)).sum::<f64>().sqrt();
-                let scale = if step > 0.05 * dmean { 0.05 * dmean / step } else { 1.0 };
-                for a in 0..D {
-                    x[i * D + a] = (x[i * D + a] + v[i * D + a] * dt * scale).rem_euclid(l);
-                }
-                moved[i] += step * scale;
-                rebuild |= moved[i] > 0.5 * margin;
-            }
-            if rebuild {
-                pairs = Dim::<D>::candidate_pairs_cells(&x, radii, margin, bx);
-                moved.iter_mut().for_each(|m| *m = 0.0);
-            }
-            overlap = forces(&x, l, &pairs, &mut f);
-            let power: f64 = f.iter().zip(&v).map(|(a, b)| a * b).sum();
-            if power > 0.0 {
-                let (vn, fn_) = (v.iter().map(|a| a * a).sum::<f64>().sqrt(), f.iter().map(|a| a * a).sum::<f64>().sqrt());
-                for a in 0..n * D {
-                    v[a] = (1.0 - alpha) * v[a] + alpha * vn * f[a] / fn_.max(1e-300);
-                }
-                n_pos += 1;
-                if n_pos > 5 {
-                    dt = (dt * 1.1).min(dt_max);
-                    alpha *= 0.99;
-                }
-            } else {
-                v.iter_mut().for_each(|a| *a = 0.0);
-                dt *= 0.5;
-                alpha = 0.1;
-                n_pos = 0;
-            }
+    let bx = LeBox { length: l, offset: 0.0 };
+    let mut pairs = Dim::<D>::candidate_pairs_cells(x, radii, margin, bx);
+    let mut moved = vec![0.0f64; n];
+    let (mut dt, dt_max, mut alpha, mut n_pos) = (0.05 * dmean, 0.5 * dmean, 0.1, 0usize);
+    let mut overlap = forces(x, &pairs, &mut f);
+    for _ in 0..budget {
+        if !overlap {
+            return true;
         }
-        // jammed at this density: expand and relax again
+        // semi-implicit Euler with a bounded displacement
+        for a in 0..n * D {
+            v[a] += f[a] * dt;
+        }
+        let mut rebuild = false;
+        for i in 0..n {
+            let step = (0..D).map(|a| (v[i * D + a] * dt).powi(2)).sum::<f64>().sqrt();
+            let scale = if step > 0.05 * dmean { 0.05 * dmean / step } else { 1.0 };
+            for a in 0..D {
+                x[i * D + a] = (x[i * D + a] + v[i * D + a] * dt * scale).rem_euclid(l);
+            }
+            moved[i] += step * scale;
+            rebuild |= moved[i] > 0.5 * margin;
+        }
+        if rebuild {
+            pairs = Dim::<D>::candidate_pairs_cells(x, radii, margin, bx);
+            moved.iter_mut().for_each(|m| *m = 0.0);
+        }
+        overlap = forces(x, &pairs, &mut f);
+        let power: f64 = f.iter().zip(&v).map(|(a, b)| a * b).sum();
+        if power > 0.0 {
+            let (vn, fn_) = (v.iter().map(|a| a * a).sum::<f64>().sqrt(), f.iter().map(|a| a * a).sum::<f64>().sqrt());
+            for a in 0..n * D {
+                v[a] = (1.0 - alpha) * v[a] + alpha * vn * f[a] / fn_.max(1e-300);
+            }
+            n_pos += 1;
+            if n_pos > 5 {
+                dt = (dt * 1.1).min(dt_max);
+                alpha *= 0.99;
+            }
+        } else {
+            v.iter_mut().for_each(|a| *a = 0.0);
+            dt *= 0.5;
+            alpha = 0.1;
+            n_pos = 0;
+        }
+    }
+    !overlap
+}
+
+/// FIRE iterations of one relaxation of [`soft_start`] before its density counts as jammed.
+const RELAX_BUDGET: usize = 200_000;
+/// Gaps (in mean diameters) of the jammed start that are closed by projection before the
+/// hard-sphere compression (see [`Simulation::from_near_contacts`]).
+const NEAR_CONTACT: f64 = 0.01;
+/// FIRE iterations of one compression step of [`jammed_start`].
+const JAM_BUDGET: usize = 20_000;
+
+/// A dense start without overlaps: uniformly random centres at packing fraction `phi`,
+/// relaxed (see [`relax`]); if that fails within the budget, the configuration is expanded
+/// by 1 % and relaxed again. Returns the positions (flat), the box side and the packing
+/// fraction reached.
+fn soft_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> (Vec<f64>, f64, f64)
+where
+    Dim<D>: BroadPhase,
+{
+    let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
+    let mut l = (vol / phi).powf(1.0 / D as f64);
+    let mut x: Vec<f64> = (0..radii.len() * D).map(|_| rng.random::<f64>() * l).collect();
+    while !relax::<D>(&mut x, l, radii, RELAX_BUDGET) {
         x.iter_mut().for_each(|a| *a *= 1.01);
         l *= 1.01;
     }
+    (x, l, vol / l.powi(D as i32))
+}
+
+/// A soft start `x` (flat, box side `l`) compressed towards jamming: the packing fraction is
+/// raised by a step (positions scaled with the box) and the overlaps relaxed away again,
+/// while that succeeds within [`JAM_BUDGET`] iterations; a failed step is halved, down to
+/// 1e-3. The box stays at least `lmin`. Ends just below the soft jamming density of this
+/// protocol, so that the hard-sphere compression under shear that follows only closes the
+/// last gaps. Returns the positions, the box side and the packing fraction.
+fn jammed_start<const D: usize>(mut x: Vec<f64>, mut l: f64, radii: &[f64], lmin: f64) -> (Vec<f64>, f64, f64)
+where
+    Dim<D>: BroadPhase,
+{
+    let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
+    let mut step: f64 = 0.02;
+    while step >= 1e-3 {
+        let s = (1.0 + step).powf(-1.0 / D as f64);
+        let mut y: Vec<f64> = x.iter().map(|a| a * s).collect();
+        if l * s > lmin && relax::<D>(&mut y, l * s, radii, JAM_BUDGET) {
+            (x, l) = (y, l * s);
+        } else {
+            step *= 0.5;
+        }
+    }
+    (x, l, vol / l.powi(D as i32))
+}
+
+/// The hard-sphere state at pressure `target` from the soft start `x` (flat, box side `l`)
+/// compressed towards jamming (see [`jammed_start`]), its pairs within [`NEAR_CONTACT`] of
+/// touching closed (see [`Simulation::from_near_contacts`]): `None` when it is denser than
+/// the target (the pressure constraint dilates it, κ > 0: the target lies below this
+/// protocol's jamming, and the compression from the soft start approaches it from below
+/// instead) or cannot be solved. Returns it and its packing fraction.
+fn near_jamming_start<const D: usize>(x: &[f64], l: f64, radii: &[f64], lmin: f64, ens: Ensemble, acc: Accuracy) -> Option<(Simulation<D>, f64)>
+where
+    Dim<D>: BroadPhase,
+{
+    let (y, l, phi) = jammed_start::<D>(x.to_vec(), l, radii, lmin);
+    let pos = y.chunks(D).map(|c| std::array::from_fn(|a| c[a])).collect();
+    let sim = Simulation::<D>::from_near_contacts(pos, radii.to_vec(), l, ens, acc, NEAR_CONTACT).ok()?;
+    (sim.dilation_rate() <= 0.0).then_some((sim, phi))
 }
 
 /// Compresses under shear at the capped rate until the pressure constraint takes over (within
@@ -323,9 +413,11 @@ where
 
 /// A steady state of N particles prepared from a seeded random start: a dense packing
 /// without overlaps below jamming (FIRE on soft overlaps; random sequential addition when
-/// the target packing fraction is dilute), compressed under shear at a bounded rate up to
-/// the target pressure (then constant pressure) or the target packing fraction (then
-/// constant volume), then `equilibration_strain` of shear. The returned state has strain 0
+/// the target packing fraction is dilute; for a pressure target with
+/// [`Start::NearJamming`], compressed towards jamming and its near contacts closed, see
+/// [`jammed_start`] and [`Simulation::from_near_contacts`]), compressed under shear at a bounded rate up to the
+/// target pressure (then constant pressure) or the target packing fraction (then constant
+/// volume), then `equilibration_strain` of shear. The returned state has strain 0
 /// and an empty event log. Same seed and build: same state.
 pub fn prepare<const D: usize>(p: &PrepareParams) -> Result<Simulation<D>>
 where
@@ -364,21 +456,29 @@ where
     let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
     phi0 = phi0.min(vol / lmin.powi(D as i32));
     let (pos, l) = if phi0 > rsa_max {
-        let (pos, l, phi) = soft_start::<D>(&radii, phi0, &mut rng);
+        let (x, l, phi) = soft_start::<D>(&radii, phi0, &mut rng);
         phi0 = phi;
-        (pos, l)
+        (x, l)
     } else {
         loop {
-            if let Some(s) = random_start::<D>(&radii, phi0, &mut rng) {
-                break s;
+            if let Some((pos, l)) = random_start::<D>(&radii, phi0, &mut rng) {
+                break (pos.iter().flatten().cloned().collect(), l);
             }
             phi0 *= 0.8;
         }
     };
+    let points = |x: &[f64]| -> Vec<[f64; D]> { x.chunks(D).map(|c| std::array::from_fn(|a| c[a])).collect() };
     let mut sim = match p.target {
         Target::Pressure(target) => {
             let ens = Ensemble::Pressure { target, max_compression_rate: p.max_compression_rate };
-            let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
+            let near = if p.start == Start::NearJamming && phi0 > rsa_max { near_jamming_start::<D>(&pos, l, &radii, lmin, ens, p.accuracy) } else { None };
+            let mut sim = match near {
+                Some((sim, phi)) => {
+                    phi0 = phi;
+                    sim
+                }
+                None => Simulation::<D>::from_state(points(&pos), radii, l, 0.0, ens, p.accuracy)?,
+            };
             sim.set_observe(Observe::NONE);
             compress_to_pressure(&mut sim, target, p.max_compression_rate, 20.0 + 10.0 * (1.0 / phi0).ln() / p.max_compression_rate)?;
             sim
@@ -387,7 +487,7 @@ where
             // compression at the capped rate; a constant-pressure ensemble at a pressure no
             // flowing state reaches lets rigid loops through the box dilate instead of jamming
             let ens = Ensemble::Pressure { target: 1e7, max_compression_rate: p.max_compression_rate };
-            let mut sim = Simulation::<D>::from_state(pos, radii, l, 0.0, ens, p.accuracy)?;
+            let mut sim = Simulation::<D>::from_state(points(&pos), radii, l, 0.0, ens, p.accuracy)?;
             sim.set_observe(Observe::NONE);
             if phi > sim.packing_fraction() {
                 let budget = 20.0 + 10.0 * (phi / phi0).ln() / p.max_compression_rate;

@@ -3,7 +3,7 @@
 
 use asm_core::{
     prepare, Accuracy, AsmError, SolverPolicy, BroadPhase, Dim, Ensemble, Event, EventKind, Observe, PrepareParams, SavedState,
-    Simulation, Sizes, Stats, Target,
+    Simulation, Sizes, Start, Stats, Target,
 };
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::PyRuntimeError;
@@ -299,7 +299,7 @@ impl PySimulation {
     }
 
     #[staticmethod]
-    #[pyo3(signature = (dim, n, pressure, phi, sizes, size_ratio, seed, max_compression_rate, equilibration_strain, accuracy=None))]
+    #[pyo3(signature = (dim, n, pressure, phi, sizes, size_ratio, seed, max_compression_rate, equilibration_strain, start, accuracy=None))]
     #[allow(clippy::too_many_arguments)]
     fn prepare(
         py: Python<'_>,
@@ -312,9 +312,11 @@ impl PySimulation {
         seed: u64,
         max_compression_rate: f64,
         equilibration_strain: f64,
+        start: &str,
         accuracy: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
         let err = |e| to_pyerr(py, e);
+        let start = Start::from_name(start).ok_or_else(|| err(AsmError::invalid("start", format!("{start:?}"), "\"compression\" or \"near_jamming\"")))?;
         let target = match (pressure, phi) {
             (Some(p), None) => Target::Pressure(p),
             (None, Some(f)) => Target::PackingFraction(f),
@@ -345,6 +347,7 @@ impl PySimulation {
             seed,
             max_compression_rate,
             equilibration_strain,
+            start,
             accuracy: accuracy_of(accuracy)?,
         };
         let r: asm_core::Result<Box<dyn AnySim>> = py.detach(|| match dim {

@@ -2,3 +2,4 @@
 mod analytic;
 mod checkpoint;
 mod policies;
+mod prepare;
