@@ -589,8 +589,8 @@ fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<
     let mut precond = |cols: &[usize], rs: &[Vec<f64>], zs: &mut [Vec<f64>], counts: &mut SolveCounts| {
         let work = &mut work[..pd * cols.len()];
         work.iter_mut().for_each(|w| *w = 0.0);
-        for (w, &i) in work.chunks_mut(pd.max(1)).zip(cols) {
-            let r = &rs[i];
+        for (j, &i) in cols.iter().enumerate() {
+            let (w, r) = (&mut work[j * pd..(j + 1) * pd], &rs[i]);
             for &c in &act {
                 let t = map[c];
                 if t != usize::MAX && pmask[t] {
@@ -600,8 +600,8 @@ fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<
         }
         p.solve_columns_in_place(work, cols.len());
         counts.solves += cols.len() as u64;
-        for (w, &i) in work.chunks_mut(pd.max(1)).zip(cols) {
-            let (r, z) = (&rs[i], &mut zs[i]);
+        for (j, &i) in cols.iter().enumerate() {
+            let (w, r, z) = (&mut work[j * pd..(j + 1) * pd], &rs[i], &mut zs[i]);
             if bd.ok {
                 bd.eliminate(w);
                 let nw = bd.new.len();
