@@ -69,11 +69,13 @@ pub enum Start {
     #[default]
     Compression,
     /// The soft packing first compressed towards jamming by FIRE and its near contacts closed
-    /// (see [`Simulation::from_near_contacts`]): 3D N = 2000 at p = 100 or 1000 in about a
-    /// minute instead of half an hour to hours. The state is denser and more connected than a
-    /// compressed one at the same p, so the equilibration approaches the steady state from
-    /// above in φ. Falls back on the compression when that start is denser than the target
-    /// (the pressure constraint would dilate it, κ > 0).
+    /// (see [`Simulation::from_near_contacts`]), then compressed under shear as above if it
+    /// cannot carry the target yet: 3D N = 2000 at p = 100 in 81 s instead of 27 min (at
+    /// p = 1000 the start still needs the compression, and it is not much faster). The state
+    /// is not the compression's (3D N = 2000 p = 100: denser and more connected), so the
+    /// equilibration approaches the steady state from another side. Falls back on the
+    /// compression when that start is denser than the target (the pressure constraint would
+    /// dilate it, κ > 0).
     NearJamming,
 }
 
