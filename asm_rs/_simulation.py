@@ -173,9 +173,10 @@ class Simulation:
         ``start="near_jamming"`` (pressure targets): the soft packing is first compressed
         towards jamming by FIRE and its pairs within 0.01 diameters of touching are closed
         by projection, so that they start as contacts instead of closing one collision at a
-        time (3D N = 2000: minutes instead of hours). That state is denser than one
-        compressed to the same pressure: the equilibration approaches the steady state from
-        above in φ. A target below this start's pressure falls back on the compression."""
+        time (3D N = 2000 at p = 100: 81 s instead of 27 min). That state is not the one
+        compressed to the same pressure, so the equilibration approaches the steady state
+        from another side. A target below this start's pressure falls back on the
+        compression."""
         if dim not in (2, 3):
             raise InputError(f"invalid dim = {dim!r}: allowed is 2 or 3")
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
