@@ -173,7 +173,8 @@ class Simulation:
         ``start="near_jamming"`` (pressure targets): the soft packing is first compressed
         towards jamming by FIRE and its pairs within 0.01 diameters of touching are closed
         by projection, so that they start as contacts instead of closing one collision at a
-        time (3D N = 2000 at p = 100: 81 s instead of 27 min). That state is not the one
+        time (3D N = 2000: p = 100 in 220 s instead of 27 min, p = 1000 in 216 s instead of
+        hours). That state is not the one
         compressed to the same pressure, so the equilibration approaches the steady state
         from another side. A target below this start's pressure falls back on the
         compression."""

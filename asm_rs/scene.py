@@ -117,7 +117,8 @@ class Prepare:
     equilibration_collisions: int | None = None
     #: how a pressure target is approached from the random start (``Simulation.prepare``):
     #: compressed under shear from below, or from a soft packing near jamming with its near
-    #: contacts closed (3D N = 2000 p = 100: 81 s instead of 27 min; another state, so the
+    #: contacts closed (3D N = 2000: p = 100 in 220 s instead of 27 min, p = 1000 in 216 s
+    #: instead of hours; another state, so the
     #: equilibration approaches the steady state from another side)
     start: Literal["compression", "near_jamming"] = "compression"
 

@@ -70,9 +70,9 @@ pub enum Start {
     Compression,
     /// The soft packing first compressed towards jamming by FIRE and its near contacts closed
     /// (see [`Simulation::from_near_contacts`]), then compressed under shear as above if it
-    /// cannot carry the target yet: 3D N = 2000 at p = 100 in 81 s instead of 27 min (at
-    /// p = 1000 the start still needs the compression, and it is not much faster). The state
-    /// is not the compression's (3D N = 2000 p = 100: denser and more connected), so the
+    /// cannot carry the target yet: 3D N = 2000 from random to p = 100 in 220 s instead of
+    /// 27 min, to p = 1000 in 216 s instead of hours. The state is not the compression's
+    /// (3D N = 2000 p = 100: denser and more connected), so the
     /// equilibration approaches the steady state from another side. Falls back on the
     /// compression when that start is denser than the target (the pressure constraint would
     /// dilate it, κ > 0).
@@ -304,8 +304,10 @@ const RELAX_BUDGET: usize = 200_000;
 /// Gaps (in mean diameters) of the jammed start that are closed by projection before the
 /// hard-sphere compression (see [`Simulation::from_near_contacts`]).
 const NEAR_CONTACT: f64 = 0.01;
-/// FIRE iterations of one compression step of [`jammed_start`].
-const JAM_BUDGET: usize = 20_000;
+/// FIRE iterations of one compression step of [`jammed_start`]: near jamming FIRE slows
+/// down, and with 2e4 the 3D N = 2000 start stopped at φ 0.619, too loose to carry p = 1000
+/// within the compression cap; with 1e5 it reaches 0.628 and carries it (216 s in all).
+const JAM_BUDGET: usize = 100_000;
 
 /// A dense start without overlaps: uniformly random centres at packing fraction `phi`,
 /// relaxed (see [`relax`]); if that fails within the budget, the configuration is expanded
