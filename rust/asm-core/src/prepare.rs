@@ -327,6 +327,11 @@ where
     (x, l, vol / l.powi(D as i32))
 }
 
+/// Flat coordinates, D per particle, as points.
+fn points<const D: usize>(x: &[f64]) -> Vec<[f64; D]> {
+    x.chunks(D).map(|c| std::array::from_fn(|a| c[a])).collect()
+}
+
 /// A soft start `x` (flat, box side `l`) compressed towards jamming: the packing fraction is
 /// raised by a step (positions scaled with the box) and the overlaps relaxed away again,
 /// while that succeeds within [`JAM_BUDGET`] iterations; a failed step is halved, down to
@@ -362,8 +367,7 @@ where
     Dim<D>: BroadPhase,
 {
     let (y, l, phi) = jammed_start::<D>(x.to_vec(), l, radii, lmin);
-    let pos = y.chunks(D).map(|c| std::array::from_fn(|a| c[a])).collect();
-    let sim = Simulation::<D>::from_near_contacts(pos, radii.to_vec(), l, ens, acc, NEAR_CONTACT).ok()?;
+    let sim = Simulation::<D>::from_near_contacts(points(&y), radii.to_vec(), l, ens, acc, NEAR_CONTACT).ok()?;
     (sim.dilation_rate() <= 0.0).then_some((sim, phi))
 }
 
@@ -471,7 +475,6 @@ where
             phi0 *= 0.8;
         }
     };
-    let points = |x: &[f64]| -> Vec<[f64; D]> { x.chunks(D).map(|c| std::array::from_fn(|a| c[a])).collect() };
     let mut sim = match p.target {
         Target::Pressure(target) => {
             let ens = Ensemble::Pressure { target, max_compression_rate: p.max_compression_rate };
