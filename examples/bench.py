@@ -8,6 +8,7 @@ against the floor, side by side with another build, and the cost per unit strain
 States (read from `rust/asm-core/benches/states/`; missing ones are prepared and recorded):
 - B1: 2D, N = 1024, p = 100 (prepared, then 0.05 strain of shear);
 - 3D N = 2000 p = 100: the recorded prepared state;
+- 3D N = 2000 p = 1000: the recorded state prepared with `start="near_jamming"` (seed 8);
 - B2: 3D, N = 2048, p = 1000, the recorded N = 256 state tiled 2×2×2 (its copies still collide
   nearly together over a short window, so its rate is optimistic).
 
@@ -73,12 +74,13 @@ def tile(st: dict, k: int) -> dict:
     return dict(positions=pos, radii=np.tile(a, k**D), box_length=k * L, offset=(k * off) % (k * L))
 
 
-def state(dim: int, n: int, p: float, seed: int = 1) -> dict:
-    path = STATES / f"{dim}d_n{n}_p{p:g}_seed{seed}.txt"
+def state(dim: int, n: int, p: float, seed: int = 1, start: str = "compression") -> dict:
+    tag = "" if start == "compression" else f"_{start}"
+    path = STATES / f"{dim}d_n{n}_p{p:g}_seed{seed}{tag}.txt"
     if not path.exists():
         t0 = time.perf_counter()
         sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=p, seed=seed, max_compression_rate=1.0,
-                                        equilibration_strain=EQUILIBRATION[dim])
+                                        equilibration_strain=EQUILIBRATION[dim], start=start)
         write_state(path, sim)
         print(f"  prepared and recorded {path.name} in {time.perf_counter() - t0:.0f} s")
     return read_state(path)
@@ -105,7 +107,7 @@ def load(spec: dict) -> dict:
     if spec.get("tiled_from"):
         base = state(spec["dim"], spec["tiled_from"], spec["p"])
         return tile(base, round((spec["n"] / spec["tiled_from"]) ** (1 / spec["dim"])))
-    return state(spec["dim"], spec["n"], spec["p"])
+    return state(spec["dim"], spec["n"], spec["p"], spec.get("seed", 1), spec.get("start", "compression"))
 
 
 def measure(spec: dict) -> dict:
@@ -199,6 +201,7 @@ def main() -> None:
     states = {
         "B1": dict(dim=2, n=1024, p=100.0, strain=args.strain_b1),
         "3D N=2000 p=100": dict(dim=3, n=2000, p=100.0, strain=args.strain_3d),
+        "3D N=2000 p=1000": dict(dim=3, n=2000, p=1000.0, strain=args.strain_3d, seed=8, start="near_jamming"),
         "B2": dict(dim=3, n=2048, p=1000.0, strain=args.strain_b2, tiled_from=256),
     }
     if not args.skip_speed:

@@ -200,12 +200,14 @@ where
                         arg = x;
                     }
                 }
+                // a contact still at f = 0 whose solve is positive stays: from a cold start
+                // (every f = 0, α = 0) only the blocking ones leave, not the whole set
                 for x in 0..m {
                     if !active[x] {
                         continue;
                     }
                     f[x] += alpha * (z[x] - f[x]);
-                    if x == arg || f[x] <= 0.0 {
+                    if x == arg || (f[x] <= 0.0 && z[x] <= 0.0) {
                         f[x] = 0.0;
                         active[x] = false;
                     }
