@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from . import errors
 from ._asm_rs import __version__
+from ._progress import PrepareProgress
 from ._simulation import Accuracy, Simulation, accuracy_preset
 from .runner import info, read_table, run_scene
 from .scene import Scene
@@ -22,6 +23,7 @@ __all__ = [
     "InputError",
     "NumericalError",
     "OverlapError",
+    "PrepareProgress",
     "Scene",
     "Simulation",
     "Sweep",

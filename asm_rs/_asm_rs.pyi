@@ -1,11 +1,20 @@
 """Type stub of the compiled module (private: use asm_rs.Simulation)."""
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 __version__: str
+
+class _Preparation:
+    stage: Literal["compression", "equilibration", "done"]
+    target: tuple[str, float]
+    equilibration_strain: float
+    compressed_at: float | None
+    def to_dict(self) -> dict[str, object]: ...
+    @staticmethod
+    def from_dict(d: dict[str, object]) -> _Preparation: ...
 
 class _Simulation:
     @staticmethod
@@ -20,7 +29,7 @@ class _Simulation:
         accuracy: dict[str, object] | None = None,
     ) -> _Simulation: ...
     @staticmethod
-    def prepare(
+    def start(
         dim: int,
         n: int,
         pressure: float | None,
@@ -32,9 +41,10 @@ class _Simulation:
         equilibration_strain: float,
         start: str,
         accuracy: dict[str, object] | None = None,
-    ) -> _Simulation: ...
+    ) -> tuple[_Simulation, _Preparation]: ...
     def run(self, strain: float) -> None: ...
-    def prepare_from(self, pressure: float, max_compression_rate: float, equilibration_strain: float) -> None: ...
+    def start_from(self, pressure: float, max_compression_rate: float, equilibration_strain: float) -> _Preparation: ...
+    def advance(self, prep: _Preparation) -> Literal["compression", "equilibration", "done"]: ...
     def reset_log(self) -> None: ...
     dim: int
     n: int

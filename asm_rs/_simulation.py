@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from typing import Literal, TypedDict, cast
 
 import numpy as np
@@ -11,6 +13,7 @@ import pyarrow as pa
 import scipy.sparse as sp
 
 from . import _asm_rs
+from ._progress import PrepareProgress, print_progress
 from .errors import InputError
 
 __all__ = ["Simulation", "Accuracy"]
@@ -18,6 +21,8 @@ __all__ = ["Simulation", "Accuracy"]
 Ensemble = Literal["volume", "pressure"]
 Sizes = Literal["monodisperse", "bidisperse", "polydisperse"]
 Start = Literal["compression", "near_jamming"]
+#: ``progress=`` of a preparation: a bar on stderr (True), nothing (False), or a callable
+Progress = bool | Callable[[PrepareProgress], None]
 
 
 Solver = Literal["refactor", "reuse", "pcg"]
@@ -162,6 +167,7 @@ class Simulation:
         start: Start = "compression",
         accuracy: Accuracy | Preset | None = None,
         solver: Solver | None = None,
+        progress: Progress = False,
     ) -> Simulation:
         """A sheared steady state prepared from a seeded random start (a packing without
         overlaps below jamming, relaxed by FIRE on soft overlaps; random sequential addition
@@ -177,7 +183,37 @@ class Simulation:
         hours). That state is not the one
         compressed to the same pressure, so the equilibration approaches the steady state
         from another side. A target below this start's pressure falls back on the
-        compression."""
+        compression.
+
+        ``progress=True`` draws a bar on stderr (stage, p or φ against the target, time
+        left while equilibrating); a callable instead gets a :class:`PrepareProgress` after
+        every chunk of 0.01 strain. Ctrl-C stops the preparation within a step (or 1000
+        FIRE iterations of the start) and raises ``KeyboardInterrupt``."""
+        sim, prep = cls._start(dim=dim, n=n, pressure=pressure, phi=phi, sizes=sizes, size_ratio=size_ratio,
+                               seed=seed, max_compression_rate=max_compression_rate,
+                               equilibration_strain=equilibration_strain, start=start, accuracy=accuracy,
+                               solver=solver)
+        sim._finish(prep, progress)
+        return sim.set_observe()
+
+    @classmethod
+    def _start(
+        cls,
+        *,
+        dim: Literal[2, 3],
+        n: int,
+        pressure: float | None,
+        phi: float | None,
+        sizes: Sizes,
+        size_ratio: float,
+        seed: int,
+        max_compression_rate: float,
+        equilibration_strain: float,
+        start: Start,
+        accuracy: Accuracy | Preset | None,
+        solver: Solver | None,
+    ) -> tuple[Simulation, _asm_rs._Preparation]:
+        """The start of :meth:`prepare` and what finishes it (see :meth:`_finish`)."""
         if dim not in (2, 3):
             raise InputError(f"invalid dim = {dim!r}: allowed is 2 or 3")
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
@@ -186,38 +222,76 @@ class Simulation:
             raise InputError(f"invalid seed = {seed!r}: allowed is an integer in [0, 2**64)")
         p = None if pressure is None else _finite_number(pressure, "pressure")
         f = None if phi is None else _finite_number(phi, "phi")
-        return cls(
-            _asm_rs._Simulation.prepare(
-                int(dim),
-                int(n),
-                p,
-                f,
-                sizes,
-                _finite_number(size_ratio, "size_ratio"),
-                int(seed),
-                _finite_number(max_compression_rate, "max_compression_rate"),
-                _finite_number(equilibration_strain, "equilibration_strain"),
-                start,
-                _accuracy(accuracy, solver),
-            )
+        sim, prep = _asm_rs._Simulation.start(
+            int(dim),
+            int(n),
+            p,
+            f,
+            sizes,
+            _finite_number(size_ratio, "size_ratio"),
+            int(seed),
+            _finite_number(max_compression_rate, "max_compression_rate"),
+            _finite_number(equilibration_strain, "equilibration_strain"),
+            start,
+            _accuracy(accuracy, solver),
         )
+        return cls(sim), prep
+
+    def _finish(self, prep: _asm_rs._Preparation, progress: Progress,
+                on_chunk: Callable[[_asm_rs._Preparation], None] | None = None) -> None:
+        """Advances the preparation ``prep`` chunk by chunk to its end, reporting to
+        ``progress`` and calling ``on_chunk`` (a checkpoint) after each."""
+        report = print_progress if progress is True else (progress or None)
+        if report is not None and not callable(report):
+            raise InputError(f"invalid progress = {progress!r}: allowed is a bool or a callable")
+        t0 = time.monotonic()
+        t_eq = (math.nan, 0.0)  # (wall time, strain) at which the equilibration began
+        while prep.stage != "done":
+            stage = self._sim.advance(prep)
+            if on_chunk is not None:
+                on_chunk(prep)
+            if report is None:
+                continue
+            now = time.monotonic()
+            at = prep.compressed_at
+            if at is not None and math.isnan(t_eq[0]):
+                t_eq = (now, self.strain)
+            eq = prep.equilibration_strain
+            done = 1.0 if stage == "done" else (0.0 if at is None else min(1.0, (self.strain - at) / eq) if eq > 0 else 1.0)
+            rate = (self.strain - t_eq[1]) / (now - t_eq[0]) if now > t_eq[0] else math.nan
+            left = 0.0 if stage == "done" else (at + eq - self.strain) / rate if at is not None and rate > 0 else math.nan
+            report(PrepareProgress(stage=stage, strain=self.strain if stage != "done" else math.nan,
+                                   pressure=self.pressure, packing_fraction=self.packing_fraction,
+                                   target=prep.target, equilibrated=done, elapsed=now - t0, eta=left))
 
     def prepare_from(
-        self, *, pressure: float, max_compression_rate: float = 0.1, equilibration_strain: float = 1.0
+        self, *, pressure: float, max_compression_rate: float = 0.1, equilibration_strain: float = 1.0,
+        progress: Progress = False,
     ) -> Simulation:
         """Brings this constant-pressure state to another ``pressure``: compressed under shear
         at most at ``max_compression_rate`` until the target is reached (or dilated), then
         sheared by ``equilibration_strain``; the strain restarts at 0 with an empty event log.
         A ladder of pressures prepared this way costs far less near jamming than
-        :meth:`prepare` from random for each. Returns ``self``."""
+        :meth:`prepare` from random for each. ``progress`` as in :meth:`prepare`; Ctrl-C
+        stops it within a step. Returns ``self``."""
         if self.ensemble != "pressure":
             raise InputError(f"invalid ensemble = {self.ensemble!r}: allowed is a constant-pressure state")
-        self._sim.prepare_from(
+        prep = self._start_from(pressure=pressure, max_compression_rate=max_compression_rate,
+                                equilibration_strain=equilibration_strain)
+        observe = self._sim.observe()
+        self._sim.set_observe(0, 0, 0)
+        try:
+            self._finish(prep, progress)
+        finally:
+            self._sim.set_observe(*observe)
+        return self
+
+    def _start_from(self, *, pressure: float, max_compression_rate: float, equilibration_strain: float) -> _asm_rs._Preparation:
+        return self._sim.start_from(
             _finite_number(pressure, "pressure"),
             _finite_number(max_compression_rate, "max_compression_rate"),
             _finite_number(equilibration_strain, "equilibration_strain"),
         )
-        return self
 
     def reset_log(self) -> Simulation:
         """Restarts the strain count at 0 and empties the event log (event ids restart at 0),

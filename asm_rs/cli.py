@@ -63,12 +63,13 @@ def _reproduce(a: argparse.Namespace) -> int:
 
 
 def _info_exit(out: object, strict: bool = False) -> int:
-    """Prints the summary; with ``strict`` the exit code says whether the run ended well."""
+    """Prints the summary; the exit code is 1 for a failed run, and with ``strict`` for any
+    run that did not end done or interrupted."""
     d = info(out)  # type: ignore[arg-type]
     state = d["status"].get("state", "unknown")
     if not _quiet:
         print(_summary(d))
-    return 0 if not strict or state in ("done", "interrupted") else 1
+    return 1 if state == "failed" or (strict and state not in ("done", "interrupted")) else 0
 
 
 def _summary(d: dict[str, object]) -> str:
@@ -78,7 +79,10 @@ def _summary(d: dict[str, object]) -> str:
     target = f"p* = {e.pressure:g}" if e.kind == "pressure" else f"phi = {e.phi:g}"
     lines = [
         f"scene: {s.dim}D, N = {s.n}, {s.sizes} (ratio {s.size_ratio:g}), seed {s.seed}, {target}",
-        f"state: {st.get('state', 'unknown')} at strain {float(st.get('strain', 0.0)):.6g} of {r.strain:g}"  # type: ignore[arg-type]
+        (f"state: {st.get('state', 'unknown')} while preparing ({st.get('stage', 'start')}, at strain "
+         f"{float(st.get('strain', 0.0)):.6g} of the preparation)"  # type: ignore[arg-type]
+         if "preparing" in (st.get("state"), st.get("phase")) else
+         f"state: {st.get('state', 'unknown')} at strain {float(st.get('strain', 0.0)):.6g} of {r.strain:g}")  # type: ignore[arg-type]
         + (f"  ({st['error']})" if "error" in st else ""),
         f"asm_rs {st.get('asm_rs_version', '?')}",
         "tables:",

@@ -41,7 +41,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ._asm_rs import __version__
+from ._asm_rs import _Preparation, __version__
+from ._progress import mmss, progress_line
 from ._simulation import Simulation
 from .errors import AsmError, InputError
 from .scene import Scene
@@ -154,30 +155,7 @@ class _Progress:
                 gained = n - self.c0
                 eta = wall * (self.collisions - n) / gained if gained > 0 else float("inf")
         z = 2 * len(sim.forces) / sim.n
-        _progress_line(done, f"strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | p {sim.pressure:.4g} | z {z:.3f} | eta {_mmss(eta)}", final)
-
-
-def _mmss(seconds: float) -> str:
-    return "--" if not math.isfinite(seconds) else f"{int(seconds) // 60}m{int(seconds) % 60:02d}s"
-
-
-_last_log_line = -math.inf  # when the last line went to a stderr that is not a terminal
-
-
-def _progress_line(done: float, text: str, final: bool) -> None:
-    """One progress bar on stderr, redrawn in place; into a log file (not a terminal), one
-    line a minute."""
-    global _last_log_line
-    bar = f"[{'#' * int(28 * done):<28}] {text}"
-    if sys.stderr.isatty():
-        sys.stderr.write(f"\r{bar} " + ("\n" if final else ""))
-    else:
-        now = time.perf_counter()
-        if not final and now - _last_log_line < 60.0:
-            return
-        _last_log_line = now
-        sys.stderr.write(bar + "\n")
-    sys.stderr.flush()
+        progress_line(done, f"strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | p {sim.pressure:.4g} | z {z:.3f} | eta {mmss(eta)}", final)
 
 
 def _status(out: Path, **kw: Any) -> None:
@@ -486,41 +464,92 @@ def _load_checkpoint(out: Path, name: str = "checkpoint.npz") -> tuple[Simulatio
     return Simulation.restore(state), meta
 
 
-def _prepare(scene: Scene, out: Path) -> Simulation:
-    return _prepare_from(scene, out / scene.prepare.start_from) if scene.prepare.start_from is not None else _prepare_random(scene)
+def _prepare(scene: Scene, out: Path, status: Any, progress: bool, resume: bool) -> Simulation:
+    """The scene's preparation: its start (from random, or from the run ``prepare.start_from``),
+    then the compression and ``prepare.equilibration_strain`` a chunk (0.01 strain) at a time.
+    With ``run.checkpoint_seconds`` it saves ``preparation.npz`` between chunks, so that a
+    killed preparation resumes from there bit for bit."""
+    path = out / "preparation.npz"
+    if resume and path.is_file():
+        sim, meta = _load_checkpoint(out, path.name)
+        prep = _Preparation.from_dict(meta["preparation"])
+        status(state="preparing", stage=prep.stage, strain=sim.strain, pressure=sim.pressure,
+               packing_fraction=sim.packing_fraction)
+    else:
+        status(state="preparing", stage="start", strain=0.0)
+        if progress:
+            sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n}: random start ...\n")
+        sim, prep = _start_from(scene, out / scene.prepare.start_from) if scene.prepare.start_from is not None else _start_random(scene)
+    wall, last = scene.run.checkpoint_seconds, time.monotonic()
+    hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:prep3" kills at the 3rd save
+    saves = 0
+
+    def save(prep: _Preparation) -> None:
+        state = sim.save_state()
+        meta = {"stats": state.pop("stats"), "preparation": prep.to_dict(), "vc_origins": []}
+        arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
+        _write_atomic(path, lambda p: _savez(p, arrays))
+        status(state="preparing", stage=prep.stage, strain=sim.strain, pressure=sim.pressure,
+               packing_fraction=sim.packing_fraction)
+
+    def on_chunk(prep: _Preparation) -> None:
+        nonlocal last, saves
+        if wall is not None and prep.stage != "done" and time.monotonic() - last >= wall:
+            save(prep)
+            last, saves = time.monotonic(), saves + 1
+            if hook.startswith("KILL:prep") and saves >= int(hook[9:]):
+                os.kill(os.getpid(), signal.SIGKILL)
+
+    try:
+        sim._finish(prep, progress, on_chunk)
+    except KeyboardInterrupt:
+        save(prep)
+        raise
+    path.unlink(missing_ok=True)
+    return sim.set_observe()
 
 
 def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: Any) -> None:
     """Shears until ``prepare.equilibration_collisions`` collisions (``done`` of them before a
     resume), then restarts the log. It stops at every ``run.chunk`` like a run, canonicalised,
-    and with ``run.checkpoint_seconds`` saves ``equilibration.npz`` there, so that an
-    interrupted equilibration resumes bit for bit."""
+    and with ``run.checkpoint_seconds`` saves ``equilibration.npz`` there, so that a killed
+    equilibration resumes bit for bit (an interrupted one saves where Ctrl-C stopped it)."""
     n = scene.prepare.equilibration_collisions or 0
     wall, last = scene.run.checkpoint_seconds, time.monotonic()
     sim.set_observe(response_every=0, pre_state_every=0, fields_every=0)
     c0 = sim.stats()["collisions"] - done
     hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:eq100" kills after 100
-    while (done := sim.stats()["collisions"] - c0) < n:
-        sim.run(scene.run.chunk)
+
+    def save() -> int:
+        done = sim.stats()["collisions"] - c0
+        state = sim.save_state()
+        meta = {"stats": state.pop("stats"), "equilibrated": done, "vc_origins": []}
+        arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
+        _write_atomic(out / "equilibration.npz", lambda p: _savez(p, arrays))
+        status(state="equilibrating", strain=0.0, collisions=done)
+        return done
+
+    try:
+        while sim.stats()["collisions"] - c0 < n:
+            sim.run(scene.run.chunk)
+            sim.take_events()
+            sim.canonicalize()
+            if wall is not None and time.monotonic() - last >= wall:
+                done = save()
+                last = time.monotonic()
+                if hook.startswith("KILL:eq") and done >= int(hook[7:]):
+                    os.kill(os.getpid(), signal.SIGKILL)
+    except KeyboardInterrupt:
         sim.take_events()
-        sim.canonicalize()
-        if wall is not None and time.monotonic() - last >= wall:
-            done = sim.stats()["collisions"] - c0
-            state = sim.save_state()
-            meta = {"stats": state.pop("stats"), "equilibrated": done, "vc_origins": []}
-            arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
-            _write_atomic(out / "equilibration.npz", lambda p: _savez(p, arrays))
-            status(state="equilibrating", strain=0.0, collisions=done)
-            last = time.monotonic()
-            if hook.startswith("KILL:eq") and done >= int(hook[7:]):
-                os.kill(os.getpid(), signal.SIGKILL)
+        save()
+        raise
     sim.reset_log()
     (out / "equilibration.npz").unlink(missing_ok=True)
 
 
-def _prepare_random(scene: Scene) -> Simulation:
+def _start_random(scene: Scene) -> tuple[Simulation, _Preparation]:
     s, e = scene.system, scene.ensemble
-    return Simulation.prepare(
+    return Simulation._start(
         dim=s.dim,
         n=s.n,
         pressure=e.pressure if e.kind == "pressure" else None,
@@ -532,11 +561,13 @@ def _prepare_random(scene: Scene) -> Simulation:
         equilibration_strain=scene.prepare.equilibration_strain,
         start=scene.prepare.start,
         accuracy=dict(vars(scene.accuracy)),  # type: ignore[arg-type]
+        solver=None,
     )
 
 
-def _prepare_from(scene: Scene, src: Path) -> Simulation:
-    """The final state of the run in ``src`` brought to this scene's pressure and accuracy."""
+def _start_from(scene: Scene, src: Path) -> tuple[Simulation, _Preparation]:
+    """The final state of the run in ``src`` at this scene's accuracy, and its way to this
+    scene's pressure."""
     where = f"scene.prepare.start_from = {scene.prepare.start_from!r}"
     status = json.loads((src / "status.json").read_text()) if (src / "status.json").is_file() else {}
     if status.get("state") != "done" or not (src / "checkpoint.npz").is_file():
@@ -553,8 +584,10 @@ def _prepare_from(scene: Scene, src: Path) -> Simulation:
     state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol", "trajectory_tol")]
     state["solver"] = acc["solver"]
     sim = Simulation.restore(state)
-    return sim.prepare_from(pressure=e.pressure, max_compression_rate=e.max_compression_rate,
-                            equilibration_strain=scene.prepare.equilibration_strain)
+    sim.set_observe(response_every=0)
+    prep = sim._start_from(pressure=e.pressure, max_compression_rate=e.max_compression_rate,
+                           equilibration_strain=scene.prepare.equilibration_strain)
+    return sim, prep
 
 
 def table_dir(out: str | Path, table: str) -> Path:
@@ -598,7 +631,7 @@ def run_scene(
         if out.exists() and any(out.iterdir()):
             raise InputError(
                 f"invalid out = {str(out)!r}: the folder exists and is not empty; allowed is a new or "
-                "empty folder (or resume=True to continue the run in it)"
+                "empty folder (or resume=True, asm-rs run --resume DIR, to continue the run in it)"
             )
         out.mkdir(parents=True, exist_ok=True)
         if tables is not None:
@@ -624,18 +657,32 @@ def run_scene(
     else:
         for name in TABLES:
             shutil.rmtree(table_dir(out, name), ignore_errors=True)
-        if resume and (out / "equilibration.npz").is_file():
-            sim, meta = _load_checkpoint(out, "equilibration.npz")
-            done = int(meta["equilibrated"])
+        if resume and (out / "status.json").is_file():
+            wall0 = float(json.loads((out / "status.json").read_text()).get("wall_seconds", 0.0))
+        try:
+            if resume and (out / "equilibration.npz").is_file():
+                sim, meta = _load_checkpoint(out, "equilibration.npz")
+                done = int(meta["equilibrated"])
+                st = json.loads((out / "status.json").read_text())
+                st.pop("wall_seconds", None)
+                status(**{**st, "equilibration_resumes": [*st.get("equilibration_resumes", []), done]})
+            else:
+                sim, done = _prepare(scene, out, status, progress, resume), 0
+            _equilibrate(sim, scene, out, done, status)
+        except KeyboardInterrupt:
             st = json.loads((out / "status.json").read_text())
-            wall0 = float(st.pop("wall_seconds", 0.0))
-            status(**{**st, "equilibration_resumes": [*st.get("equilibration_resumes", []), done]})
-        else:
-            status(state="preparing", strain=0.0)
+            st.pop("wall_seconds", None)
+            phase = st.get("phase") if st.get("state") in ("interrupted", "failed") else st.get("state")
+            status(**{**st, "state": "interrupted", "phase": phase or "preparing"})
             if progress:
-                sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n} ...\n")
-            sim, done = _prepare(scene, out), 0
-        _equilibrate(sim, scene, out, done, status)
+                sys.stderr.write(f"\ninterrupted while {phase or 'preparing'}; resume with asm-rs run --resume {out}\n")
+            return out
+        except AsmError as e:
+            st = json.loads((out / "status.json").read_text())
+            st.pop("wall_seconds", None)
+            phase = st.get("phase") if st.get("state") in ("interrupted", "failed") else st.get("state")
+            status(**{**st, "state": "failed", "phase": phase or "preparing", "error": f"{type(e).__name__}: {e}"})
+            raise
         run = _Run(scene, out, sim, {}, {})
         sim.canonicalize()
         run.at_stop(0.0)
@@ -645,9 +692,15 @@ def run_scene(
     bar = _Progress(scene.run.strain, progress, ev0=sim.n_events, strain0=sim.strain, collisions=scene.run.collisions, run=run)
     interrupted = False
 
+    in_engine = False
+
     def on_sigint(signum: int, frame: Any) -> None:
+        # between engine calls: stop at the next stop; inside one (the engine runs the handlers
+        # every 50 ms): stop it now, so that Ctrl-C takes effect within a second
         nonlocal interrupted
         interrupted = True
+        if in_engine:
+            raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
     # test hook: "KILL:0.17" or "INT:0.12" sends that signal to this process at that strain
@@ -658,12 +711,22 @@ def run_scene(
         status(state="running", strain=sim.strain)
         for t in run.stops():
             try:
+                in_engine = True
                 sim.run_to(t)
+            except KeyboardInterrupt:
+                pass
             except AsmError as e:
                 run.flush()
-                status(state="failed", strain=sim.strain, error=f"{type(e).__name__}: {e}", stats=sim.stats())
+                status(state="failed", phase="running", strain=sim.strain, error=f"{type(e).__name__}: {e}", stats=sim.stats())
                 raise
-            run.at_stop(t)
+            finally:
+                in_engine = False
+            if sim.strain < t:
+                # stopped between stops: its events are kept and the run resumes from here
+                sim.canonicalize()
+                run._events()
+            else:
+                run.at_stop(t)
             if t >= float(hook_at):
                 os.kill(os.getpid(), getattr(signal, f"SIG{hook_sig}"))
                 hook_at = "inf"
@@ -676,7 +739,7 @@ def run_scene(
                 bar.update(sim, final=True)
                 status(state="interrupted", strain=sim.strain, stats=sim.stats())
                 if progress:
-                    sys.stderr.write(f"interrupted at strain {sim.strain:.6g}; resume with --resume\n")
+                    sys.stderr.write(f"interrupted at strain {sim.strain:.6g}; resume with asm-rs run --resume {out}\n")
                 return out
         bar.update(sim, final=True)
         run.checkpoint()

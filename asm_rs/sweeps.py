@@ -52,7 +52,8 @@ from typing import Any
 import pyarrow as pa
 
 from .errors import InputError
-from .runner import _mmss, _progress_line, _status, _write_atomic, info, run_scene
+from ._progress import mmss, progress_line
+from .runner import _status, _write_atomic, info, run_scene
 from .scene import Scene, _toml_value, tomllib
 
 __all__ = ["Sweep", "sweep", "scan", "ALIASES"]
@@ -521,5 +522,5 @@ class _Progress:
             self.frac0 = frac
         wall = now - self.t0
         eta = wall * (1 - frac) / (frac - self.frac0) if frac > self.frac0 else math.inf
-        text = f"runs {done}/{len(self.runs)} done, {failed} failed | {100 * frac:.0f} % | {_mmss(wall)}, eta {_mmss(eta)}"
-        _progress_line(frac, text, final)
+        text = f"runs {done}/{len(self.runs)} done, {failed} failed | {100 * frac:.0f} % | {mmss(wall)}, eta {mmss(eta)}"
+        progress_line(frac, text, final)

@@ -233,8 +233,15 @@ const MAX_FLOOR_STEPS: u64 = 100_000;
 /// Proximal steps allowed per solve before the forces are declared divergent.
 const MAX_PROX: usize = 200;
 
+/// Asks a long call to stop: polled between steps (and between FIRE sweeps of a
+/// preparation's start); when it returns true the call ends with [`AsmError::Interrupted`],
+/// leaving the last state reached. It should be cheap: a binding throttles its own checks.
+pub type Interrupt = std::sync::Arc<dyn Fn() -> bool + Send + Sync>;
+
 /// One ASM system: particles, box, ensemble, current contact network and its exact solution.
 pub struct Simulation<const D: usize> {
+    /// Polled between steps (not saved).
+    interrupt: Option<Interrupt>,
     pos: Vec<Vect<D>>,
     radii: Vec<f64>,
     bx: LeBox,
@@ -519,6 +526,7 @@ where
             n_collisions: 0,
             observe: Observe::default(),
             stats: Stats::default(),
+            interrupt: None,
         };
         sim.wrap_all();
         Ok(sim)
@@ -887,6 +895,7 @@ where
         let (c0, end) = (self.stats.collisions, self.strain + max_strain);
         while self.stats.collisions == c0 && self.strain < end {
             self.step(end - self.strain)?;
+            self.poll()?;
         }
         Ok(self.stats.collisions > c0)
     }
@@ -907,18 +916,41 @@ where
         while self.strain < target {
             let remaining = target - self.strain;
             self.step(remaining)?;
+            self.poll()?;
         }
         Ok(())
     }
 
-    /// Advances until the packing fraction reaches `phi` under the current (compressing) ensemble.
-    pub fn compress_to(&mut self, phi: f64, max_strain: f64) -> Result<()> {
+    /// Installs (or removes) the interrupt polled between steps.
+    pub fn set_interrupt(&mut self, interrupt: Option<Interrupt>) {
+        self.interrupt = interrupt;
+    }
+
+    /// The interrupt installed, if any.
+    pub fn interrupt(&self) -> Option<&Interrupt> {
+        self.interrupt.as_ref()
+    }
+
+    /// `Err(Interrupted)` if the interrupt asks to stop.
+    pub(crate) fn poll(&self) -> Result<()> {
+        match &self.interrupt {
+            Some(stop) if stop() => Err(AsmError::Interrupted { strain: self.strain }),
+            _ => Ok(()),
+        }
+    }
+
+    /// Advances until the packing fraction reaches `phi` under the current (compressing)
+    /// ensemble, or the strain reaches `until`; returns whether `phi` was reached. Fails when
+    /// the strain passes `give_up` first or the compression stalls (jammed below `phi`).
+    pub fn compress_to(&mut self, phi: f64, until: f64, give_up: f64) -> Result<bool> {
         let unit = self.packing_fraction() * self.volume();
         let l_target = (unit / phi).powf(1.0 / D as f64);
-        let start = self.strain;
         while self.bx.length > l_target * (1.0 + 1e-15) {
+            if self.strain >= until {
+                return Ok(false);
+            }
             let stalled = self.pressure() >= 0.5e7;
-            if self.strain - start > max_strain || stalled {
+            if self.strain > give_up || stalled {
                 return Err(AsmError::PackingFractionUnreachable {
                     target: phi,
                     reached: self.packing_fraction(),
@@ -936,6 +968,7 @@ where
             let dt_hit = if dt_hit > 0.0 { dt_hit } else { f64::INFINITY };
             let before = self.strain;
             self.step(dt_hit.min(self.acc.max_step))?;
+            self.poll()?;
             if self.strain == before {
                 continue;
             }
@@ -950,7 +983,7 @@ where
         }
         self.bx.length = l_target;
         self.bx.offset *= scale;
-        Ok(())
+        Ok(true)
     }
 
 }

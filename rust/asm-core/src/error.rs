@@ -42,6 +42,12 @@ pub enum AsmError {
         /// Smallest side allowed.
         min: f64,
     },
+    /// The caller's interrupt ([`crate::Interrupt`]) asked a long call to stop. The simulation
+    /// is left at the last state it reached (between two steps: a valid state to save).
+    Interrupted {
+        /// Strain reached.
+        strain: f64,
+    },
     /// A numerical step could not be completed to the requested accuracy.
     Numerical {
         /// Strain at which it happened.
@@ -89,6 +95,7 @@ impl fmt::Display for AsmError {
                  (too few particles to jam there); allowed is box_length > {min:.6} (twice the \
                  largest diameter plus the skin): use more particles or a smaller skin"
             ),
+            AsmError::Interrupted { strain } => write!(f, "interrupted at strain {strain:.9}"),
             AsmError::Numerical { strain, what } => {
                 write!(f, "numerical failure at strain {strain:.9}: {what}")
             }

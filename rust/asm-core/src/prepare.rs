@@ -4,7 +4,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::broadphase::{BroadPhase, Dim, LeBox};
-use crate::engine::Simulation;
+use crate::engine::{Interrupt, Simulation};
 use crate::error::{AsmError, Result};
 use crate::observe::Observe;
 use crate::params::{Accuracy, Ensemble};
@@ -217,8 +217,9 @@ fn random_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> 
 
 /// Relaxes `x` (flat, D per particle, in a periodic cube of side `l`) by FIRE (Bitzek et al.
 /// 2006) on the harmonic overlap energy until no pair overlaps, within `budget` iterations.
-/// Below jamming the energy vanishes in finitely many steps. Returns whether it did.
-fn relax<const D: usize>(x: &mut [f64], l: f64, radii: &[f64], budget: usize) -> bool
+/// Below jamming the energy vanishes in finitely many steps. Returns whether it did; polls
+/// `stop` every 1000 iterations.
+fn relax<const D: usize>(x: &mut [f64], l: f64, radii: &[f64], budget: usize, stop: &dyn Fn() -> bool) -> Result<bool>
 where
     Dim<D>: BroadPhase,
 {
@@ -255,9 +256,12 @@ where
     let mut moved = vec![0.0f64; n];
     let (mut dt, dt_max, mut alpha, mut n_pos) = (0.05 * dmean, 0.5 * dmean, 0.1, 0usize);
     let mut overlap = forces(x, &pairs, &mut f);
-    for _ in 0..budget {
+    for it in 0..budget {
         if !overlap {
-            return true;
+            return Ok(true);
+        }
+        if it % 1000 == 999 && stop() {
+            return Err(AsmError::Interrupted { strain: 0.0 });
         }
         // semi-implicit Euler with a bounded displacement
         for a in 0..n * D {
@@ -296,7 +300,7 @@ where
             n_pos = 0;
         }
     }
-    !overlap
+    Ok(!overlap)
 }
 
 /// FIRE iterations of one relaxation of [`soft_start`] before its density counts as jammed.
@@ -313,18 +317,18 @@ const JAM_BUDGET: usize = 100_000;
 /// relaxed (see [`relax`]); if that fails within the budget, the configuration is expanded
 /// by 1 % and relaxed again. Returns the positions (flat), the box side and the packing
 /// fraction reached.
-fn soft_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng) -> (Vec<f64>, f64, f64)
+fn soft_start<const D: usize>(radii: &[f64], phi: f64, rng: &mut impl Rng, stop: &dyn Fn() -> bool) -> Result<(Vec<f64>, f64, f64)>
 where
     Dim<D>: BroadPhase,
 {
     let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
     let mut l = (vol / phi).powf(1.0 / D as f64);
     let mut x: Vec<f64> = (0..radii.len() * D).map(|_| rng.random::<f64>() * l).collect();
-    while !relax::<D>(&mut x, l, radii, RELAX_BUDGET) {
+    while !relax::<D>(&mut x, l, radii, RELAX_BUDGET, stop)? {
         x.iter_mut().for_each(|a| *a *= 1.01);
         l *= 1.01;
     }
-    (x, l, vol / l.powi(D as i32))
+    Ok((x, l, vol / l.powi(D as i32)))
 }
 
 /// Flat coordinates, D per particle, as points.
@@ -338,7 +342,7 @@ fn points<const D: usize>(x: &[f64]) -> Vec<[f64; D]> {
 /// 1e-3. The box stays at least `lmin`. Ends just below the soft jamming density of this
 /// protocol, so that the hard-sphere compression under shear that follows only closes the
 /// last gaps. Returns the positions, the box side and the packing fraction.
-fn jammed_start<const D: usize>(mut x: Vec<f64>, mut l: f64, radii: &[f64], lmin: f64) -> (Vec<f64>, f64, f64)
+fn jammed_start<const D: usize>(mut x: Vec<f64>, mut l: f64, radii: &[f64], lmin: f64, stop: &dyn Fn() -> bool) -> Result<(Vec<f64>, f64, f64)>
 where
     Dim<D>: BroadPhase,
 {
@@ -347,13 +351,13 @@ where
     while step >= 1e-3 {
         let s = (1.0 + step).powf(-1.0 / D as f64);
         let mut y: Vec<f64> = x.iter().map(|a| a * s).collect();
-        if l * s > lmin && relax::<D>(&mut y, l * s, radii, JAM_BUDGET) {
+        if l * s > lmin && relax::<D>(&mut y, l * s, radii, JAM_BUDGET, stop)? {
             (x, l) = (y, l * s);
         } else {
             step *= 0.5;
         }
     }
-    (x, l, vol / l.powi(D as i32))
+    Ok((x, l, vol / l.powi(D as i32)))
 }
 
 /// The hard-sphere state at pressure `target` from the soft start `x` (flat, box side `l`)
@@ -362,41 +366,141 @@ where
 /// the target (the pressure constraint dilates it, κ > 0: the target lies below this
 /// protocol's jamming, and the compression from the soft start approaches it from below
 /// instead) or cannot be solved. Returns it and its packing fraction.
-fn near_jamming_start<const D: usize>(x: &[f64], l: f64, radii: &[f64], lmin: f64, ens: Ensemble, acc: Accuracy) -> Option<(Simulation<D>, f64)>
+fn near_jamming_start<const D: usize>(x: &[f64], l: f64, radii: &[f64], lmin: f64, ens: Ensemble, acc: Accuracy, stop: &dyn Fn() -> bool) -> Result<Option<(Simulation<D>, f64)>>
 where
     Dim<D>: BroadPhase,
 {
-    let (y, l, phi) = jammed_start::<D>(x.to_vec(), l, radii, lmin);
-    let sim = Simulation::<D>::from_near_contacts(points(&y), radii.to_vec(), l, ens, acc, NEAR_CONTACT).ok()?;
-    (sim.dilation_rate() <= 0.0).then_some((sim, phi))
+    let (y, l, phi) = jammed_start::<D>(x.to_vec(), l, radii, lmin, stop)?;
+    let Ok(sim) = Simulation::<D>::from_near_contacts(points(&y), radii.to_vec(), l, ens, acc, NEAR_CONTACT) else {
+        return Ok(None);
+    };
+    Ok((sim.dilation_rate() <= 0.0).then_some((sim, phi)))
 }
 
-/// Compresses under shear at the capped rate until the pressure constraint takes over (within
-/// `budget` strain), then sets the run's cap.
-fn compress_to_pressure<const D: usize>(sim: &mut Simulation<D>, target: f64, rate: f64, budget: f64) -> Result<()>
-where
-    Dim<D>: BroadPhase,
-{
-    let start = sim.strain();
-    while sim.dilation_rate() <= -rate {
-        if sim.strain() - start > budget {
-            return Err(AsmError::Numerical {
-                strain: sim.strain(),
-                what: format!("preparation did not reach pressure {target} within strain {budget:.1}"),
-            });
+/// Strain of one chunk of a [`Preparation`]: each ends canonicalised, so that a preparation
+/// checkpointed between chunks and restored continues bit for bit.
+pub const CHUNK: f64 = 0.01;
+
+/// What a [`Preparation`] is doing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    /// Compressed under shear at the capped rate towards the target.
+    Compression,
+    /// Sheared at the target for the equilibration strain.
+    Equilibration,
+    /// Finished: the state is the steady state asked for (strain 0, empty log).
+    Done,
+}
+
+impl Stage {
+    /// The name shown in progress and status files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Compression => "compression",
+            Stage::Equilibration => "equilibration",
+            Stage::Done => "done",
         }
-        sim.run(0.01)?;
     }
-    // dense from here on: the cap only guards against transient floppy states
-    sim.set_ensemble(Ensemble::Pressure { target, max_compression_rate: RUN_COMPRESSION_CAP.max(rate) })
 }
 
-/// Turns `sim` (typically the end of a run at a nearby pressure) into a steady state at another
-/// pressure: the target set to `pressure`, compressed under shear at most at
-/// `max_compression_rate` until it is reached (or dilated), then `equilibration_strain` of
-/// shear. Far cheaper than [`prepare`] near jamming, where the compression from a random start
-/// is long. Ends with strain 0 and an empty log; on an error `sim` is the last state reached.
-pub fn prepare_from<const D: usize>(sim: &mut Simulation<D>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> Result<()>
+/// The part of a preparation after its start ([`start`]): the compression under shear to the
+/// target, then the equilibration strain, advanced a [`CHUNK`] at a time by
+/// [`Preparation::advance`] so that a caller can report progress, checkpoint (save the
+/// simulation and this) and stop between chunks.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Preparation {
+    /// The target.
+    pub target: Target,
+    /// Largest compression rate while compressing.
+    pub max_compression_rate: f64,
+    /// Strain past which the compression fails as not reaching the target.
+    pub give_up: f64,
+    /// Strain of shear at the target.
+    pub equilibration_strain: f64,
+    /// Strain at which the compression ended (`None` while compressing).
+    pub compressed_at: Option<f64>,
+    /// Whether it has finished.
+    pub done: bool,
+}
+
+impl Preparation {
+    /// The stage it is in.
+    pub fn stage(&self) -> Stage {
+        match (self.done, self.compressed_at) {
+            (true, _) => Stage::Done,
+            (false, None) => Stage::Compression,
+            (false, Some(_)) => Stage::Equilibration,
+        }
+    }
+
+    /// Advances `sim` by one chunk of the current stage (or ends a stage) and returns the
+    /// stage it is in afterwards. Every chunk ends canonicalised.
+    pub fn advance<const D: usize>(&mut self, sim: &mut Simulation<D>) -> Result<Stage>
+    where
+        Dim<D>: BroadPhase,
+    {
+        match self.stage() {
+            Stage::Done => {}
+            Stage::Compression => {
+                let compressed = match self.target {
+                    Target::Pressure(target) => {
+                        if sim.dilation_rate() > -self.max_compression_rate {
+                            // dense from here on: the cap only guards against transient floppy states
+                            sim.set_ensemble(Ensemble::Pressure { target, max_compression_rate: RUN_COMPRESSION_CAP.max(self.max_compression_rate) })?;
+                            true
+                        } else if sim.strain() > self.give_up {
+                            return Err(AsmError::Numerical {
+                                strain: sim.strain(),
+                                what: format!("preparation did not reach pressure {target} within strain {:.1}", self.give_up),
+                            });
+                        } else {
+                            sim.run(CHUNK)?;
+                            false
+                        }
+                    }
+                    Target::PackingFraction(phi) => {
+                        let reached = phi <= sim.packing_fraction() || sim.compress_to(phi, sim.strain() + CHUNK, self.give_up)?;
+                        if reached {
+                            sim.set_ensemble(Ensemble::Volume)?;
+                        }
+                        reached
+                    }
+                };
+                if compressed {
+                    self.compressed_at = Some(sim.strain());
+                }
+                sim.canonicalize()?;
+            }
+            Stage::Equilibration => {
+                let left = self.compressed_at.unwrap_or(0.0) + self.equilibration_strain - sim.strain();
+                if left > 0.0 {
+                    sim.run(left.min(CHUNK))?;
+                    sim.canonicalize()?;
+                } else {
+                    sim.reset_log();
+                    self.done = true;
+                }
+            }
+        }
+        Ok(self.stage())
+    }
+
+    /// Advances until done.
+    pub fn finish<const D: usize>(&mut self, sim: &mut Simulation<D>) -> Result<()>
+    where
+        Dim<D>: BroadPhase,
+    {
+        while self.advance(sim)? != Stage::Done {}
+        Ok(())
+    }
+}
+
+/// Starts turning `sim` (typically the end of a run at a nearby pressure) into a steady state
+/// at another pressure: the target set to `pressure`, then (see [`Preparation::advance`])
+/// compressed under shear at most at `max_compression_rate` until it is reached (or dilated),
+/// and `equilibration_strain` of shear. Far cheaper than [`prepare`] near jamming, where the
+/// compression from a random start is long. Observations are off until it is done.
+pub fn start_from<const D: usize>(sim: &mut Simulation<D>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> Result<Preparation>
 where
     Dim<D>: BroadPhase,
 {
@@ -409,12 +513,28 @@ where
     if !(equilibration_strain.is_finite() && equilibration_strain >= 0.0) {
         return Err(AsmError::invalid("equilibration_strain", equilibration_strain, "a finite number >= 0"));
     }
-    let observe = sim.observe();
-    sim.set_observe(Observe::NONE);
     sim.set_ensemble(Ensemble::Pressure { target: pressure, max_compression_rate })?;
-    compress_to_pressure(sim, pressure, max_compression_rate, 20.0 + 10.0 / max_compression_rate)?;
-    sim.run(equilibration_strain)?;
     sim.reset_log();
+    Ok(Preparation {
+        target: Target::Pressure(pressure),
+        max_compression_rate,
+        give_up: 20.0 + 10.0 / max_compression_rate,
+        equilibration_strain,
+        compressed_at: None,
+        done: false,
+    })
+}
+
+/// [`start_from`] run to the end. Ends with strain 0 and an empty log; the observations are
+/// kept; on an error `sim` is the last state reached.
+pub fn prepare_from<const D: usize>(sim: &mut Simulation<D>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> Result<()>
+where
+    Dim<D>: BroadPhase,
+{
+    let observe = sim.observe();
+    let mut prep = start_from(sim, pressure, max_compression_rate, equilibration_strain)?;
+    sim.set_observe(Observe::NONE);
+    prep.finish(sim)?;
     sim.set_observe(observe);
     Ok(())
 }
@@ -428,6 +548,19 @@ where
 /// volume), then `equilibration_strain` of shear. The returned state has strain 0
 /// and an empty event log. Same seed and build: same state.
 pub fn prepare<const D: usize>(p: &PrepareParams) -> Result<Simulation<D>>
+where
+    Dim<D>: BroadPhase,
+{
+    let (mut sim, mut prep) = start::<D>(p, None)?;
+    prep.finish(&mut sim)?;
+    sim.set_observe(Observe::default());
+    Ok(sim)
+}
+
+/// The start of [`prepare`]: the random (or near-jamming) state, with observations off and
+/// `interrupt` installed, and the [`Preparation`] that finishes it. `interrupt` is polled
+/// in the FIRE relaxations too.
+pub fn start<const D: usize>(p: &PrepareParams, interrupt: Option<Interrupt>) -> Result<(Simulation<D>, Preparation)>
 where
     Dim<D>: BroadPhase,
 {
@@ -449,6 +582,7 @@ where
         }
         _ => {}
     }
+    let stop = || interrupt.as_ref().is_some_and(|f| f());
     let mut rng = ChaCha8Rng::seed_from_u64(p.seed);
     let radii: Vec<f64> = diameters(p.n, p.sizes, &mut rng)?.iter().map(|d| d / 2.0).collect();
     // the start: dense but below jamming, so that the compression under shear is short
@@ -464,7 +598,7 @@ where
     let vol: f64 = radii.iter().map(|&a| ball_volume(D, a)).sum();
     phi0 = phi0.min(vol / lmin.powi(D as i32));
     let (pos, l) = if phi0 > rsa_max {
-        let (x, l, phi) = soft_start::<D>(&radii, phi0, &mut rng);
+        let (x, l, phi) = soft_start::<D>(&radii, phi0, &mut rng, &stop)?;
         phi0 = phi;
         (x, l)
     } else {
@@ -475,37 +609,29 @@ where
             phi0 *= 0.8;
         }
     };
-    let mut sim = match p.target {
+    let (mut sim, give_up) = match p.target {
         Target::Pressure(target) => {
             let ens = Ensemble::Pressure { target, max_compression_rate: p.max_compression_rate };
-            let near = if p.start == Start::NearJamming && phi0 > rsa_max { near_jamming_start::<D>(&pos, l, &radii, lmin, ens, p.accuracy) } else { None };
-            let mut sim = match near {
+            let near = if p.start == Start::NearJamming && phi0 > rsa_max { near_jamming_start::<D>(&pos, l, &radii, lmin, ens, p.accuracy, &stop)? } else { None };
+            let sim = match near {
                 Some((sim, phi)) => {
                     phi0 = phi;
                     sim
                 }
                 None => Simulation::<D>::from_state(points(&pos), radii, l, 0.0, ens, p.accuracy)?,
             };
-            sim.set_observe(Observe::NONE);
-            compress_to_pressure(&mut sim, target, p.max_compression_rate, 20.0 + 10.0 * (1.0 / phi0).ln() / p.max_compression_rate)?;
-            sim
+            (sim, 20.0 + 10.0 * (1.0 / phi0).ln() / p.max_compression_rate)
         }
         Target::PackingFraction(phi) => {
             // compression at the capped rate; a constant-pressure ensemble at a pressure no
             // flowing state reaches lets rigid loops through the box dilate instead of jamming
             let ens = Ensemble::Pressure { target: 1e7, max_compression_rate: p.max_compression_rate };
-            let mut sim = Simulation::<D>::from_state(points(&pos), radii, l, 0.0, ens, p.accuracy)?;
-            sim.set_observe(Observe::NONE);
-            if phi > sim.packing_fraction() {
-                let budget = 20.0 + 10.0 * (phi / phi0).ln() / p.max_compression_rate;
-                sim.compress_to(phi, budget)?;
-            }
-            sim.set_ensemble(Ensemble::Volume)?;
-            sim
+            let sim = Simulation::<D>::from_state(points(&pos), radii, l, 0.0, ens, p.accuracy)?;
+            (sim, 20.0 + 10.0 * (phi / phi0).ln() / p.max_compression_rate)
         }
     };
-    sim.run(p.equilibration_strain)?;
-    sim.reset_log();
-    sim.set_observe(Observe::default());
-    Ok(sim)
+    sim.set_observe(Observe::NONE);
+    sim.set_interrupt(interrupt);
+    let prep = Preparation { target: p.target, max_compression_rate: p.max_compression_rate, give_up, equilibration_strain: p.equilibration_strain, compressed_at: None, done: false };
+    Ok((sim, prep))
 }

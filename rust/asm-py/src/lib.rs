@@ -2,11 +2,13 @@
 //! lives in the `asm_rs` package; this crate only converts arrays and errors.
 
 use asm_core::{
-    prepare, Accuracy, AsmError, SolverPolicy, BroadPhase, Dim, Ensemble, Event, EventKind, Observe, PrepareParams, SavedState,
-    Simulation, Sizes, Start, Stats, Target,
+    Accuracy, AsmError, SolverPolicy, BroadPhase, Dim, Ensemble, Event, EventKind, Interrupt, Observe, Preparation, PrepareParams,
+    SavedState, Simulation, Sizes, Stage, Start, Stats, Target,
 };
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2};
-use pyo3::exceptions::PyRuntimeError;
+use pyo3::exceptions::{PyKeyboardInterrupt, PyRuntimeError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyType};
 
@@ -24,6 +26,50 @@ fn to_pyerr(py: Python<'_>, e: AsmError) -> PyErr {
         Ok(ty) => PyErr::from_type(ty, msg),
         Err(_) => PyRuntimeError::new_err(msg),
     }
+}
+
+/// How often a long engine call runs Python's signal handlers.
+const SIGNAL_POLL: Duration = Duration::from_millis(50);
+
+/// An interrupt that runs Python's signal handlers every [`SIGNAL_POLL`] (taking the GIL for
+/// that moment): when one raises (Ctrl-C's KeyboardInterrupt), the engine stops at its next
+/// step and the exception waits in the slot, to be raised by [`finish`].
+fn signal_interrupt() -> (Interrupt, Arc<Mutex<Option<PyErr>>>) {
+    let slot: Arc<Mutex<Option<PyErr>>> = Arc::default();
+    let (pending, last) = (slot.clone(), Mutex::new(Instant::now()));
+    let hook: Interrupt = Arc::new(move || {
+        let mut last = last.lock().unwrap();
+        if last.elapsed() < SIGNAL_POLL {
+            return false;
+        }
+        *last = Instant::now();
+        match Python::attach(|py| py.check_signals()) {
+            Ok(()) => false,
+            Err(e) => {
+                *pending.lock().unwrap() = Some(e);
+                true
+            }
+        }
+    });
+    (hook, slot)
+}
+
+/// The result of an interruptible call as Python sees it: an interrupt raises the exception
+/// the signal handler raised.
+fn finish<T>(py: Python<'_>, r: asm_core::Result<T>, slot: &Mutex<Option<PyErr>>) -> PyResult<T> {
+    r.map_err(|e| match e {
+        AsmError::Interrupted { .. } => slot.lock().unwrap().take().unwrap_or_else(|| PyKeyboardInterrupt::new_err(e.to_string())),
+        e => to_pyerr(py, e),
+    })
+}
+
+/// Runs `f` on the engine without the GIL, interruptible by Ctrl-C at its next step.
+fn interruptible<T: Send>(py: Python<'_>, sim: &mut Box<dyn AnySim>, f: impl FnOnce(&mut dyn AnySim) -> asm_core::Result<T> + Send) -> PyResult<T> {
+    let (hook, slot) = signal_interrupt();
+    sim.set_interrupt(Some(hook));
+    let r = py.detach(|| f(sim.as_mut()));
+    sim.set_interrupt(None);
+    finish(py, r, &slot)
 }
 
 /// Object-safe view of `Simulation<D>` with flat arrays, so that one Python class serves both
@@ -60,7 +106,9 @@ trait AnySim: Send + Sync {
     fn rattlers(&self) -> Vec<bool>;
     fn canonicalize(&mut self) -> asm_core::Result<()>;
     fn save(&self) -> SavedState;
-    fn prepare_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<()>;
+    fn start_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<Preparation>;
+    fn advance(&mut self, prep: &mut Preparation) -> asm_core::Result<Stage>;
+    fn set_interrupt(&mut self, interrupt: Option<Interrupt>);
     fn reset_log(&mut self);
 }
 
@@ -161,8 +209,14 @@ where
     fn save(&self) -> SavedState {
         Simulation::save(self)
     }
-    fn prepare_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<()> {
-        asm_core::prepare_from(self, pressure, max_compression_rate, equilibration_strain)
+    fn start_from(&mut self, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> asm_core::Result<Preparation> {
+        asm_core::start_from(self, pressure, max_compression_rate, equilibration_strain)
+    }
+    fn advance(&mut self, prep: &mut Preparation) -> asm_core::Result<Stage> {
+        prep.advance(self)
+    }
+    fn set_interrupt(&mut self, interrupt: Option<Interrupt>) {
+        Simulation::set_interrupt(self, interrupt)
     }
     fn reset_log(&mut self) {
         Simulation::reset_log(self)
@@ -248,6 +302,75 @@ fn accuracy_dict<'py>(py: Python<'py>, a: Accuracy) -> PyResult<Bound<'py, PyDic
     Ok(d)
 }
 
+/// A preparation between its start and its steady state (asm_core::Preparation): its
+/// stage, and a dict for checkpoints.
+#[pyclass(module = "asm_rs._asm_rs", name = "_Preparation")]
+struct PyPreparation {
+    inner: Preparation,
+}
+
+#[pymethods]
+impl PyPreparation {
+    /// "compression", "equilibration" or "done".
+    #[getter]
+    fn stage(&self) -> &'static str {
+        self.inner.stage().name()
+    }
+    /// The target as (kind, value): ("pressure", p*) or ("phi", φ).
+    #[getter]
+    fn target(&self) -> (&'static str, f64) {
+        match self.inner.target {
+            Target::Pressure(p) => ("pressure", p),
+            Target::PackingFraction(f) => ("phi", f),
+        }
+    }
+    /// Strain of shear at the target after the compression.
+    #[getter]
+    fn equilibration_strain(&self) -> f64 {
+        self.inner.equilibration_strain
+    }
+    /// Strain at which the compression ended (None while compressing).
+    #[getter]
+    fn compressed_at(&self) -> Option<f64> {
+        self.inner.compressed_at
+    }
+    /// Everything it holds, for a checkpoint (`from_dict` rebuilds it).
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let (kind, value) = self.target();
+        d.set_item("target_kind", kind)?;
+        d.set_item("target", value)?;
+        d.set_item("max_compression_rate", self.inner.max_compression_rate)?;
+        d.set_item("give_up", self.inner.give_up)?;
+        d.set_item("equilibration_strain", self.inner.equilibration_strain)?;
+        d.set_item("compressed_at", self.inner.compressed_at)?;
+        d.set_item("done", self.inner.done)?;
+        Ok(d)
+    }
+    #[staticmethod]
+    fn from_dict(py: Python<'_>, d: &Bound<'_, PyDict>) -> PyResult<Self> {
+        let get = |k: &str| -> PyResult<Bound<'_, PyAny>> {
+            d.get_item(k)?.ok_or_else(|| to_pyerr(py, AsmError::invalid("checkpoint", format!("no {k:?}"), "a dict from _Preparation.to_dict()")))
+        };
+        let value: f64 = get("target")?.extract()?;
+        let target = match get("target_kind")?.extract::<String>()?.as_str() {
+            "pressure" => Target::Pressure(value),
+            "phi" => Target::PackingFraction(value),
+            k => return Err(to_pyerr(py, AsmError::invalid("checkpoint target_kind", format!("{k:?}"), "\"pressure\" or \"phi\""))),
+        };
+        Ok(PyPreparation {
+            inner: Preparation {
+                target,
+                max_compression_rate: get("max_compression_rate")?.extract()?,
+                give_up: get("give_up")?.extract()?,
+                equilibration_strain: get("equilibration_strain")?.extract()?,
+                compressed_at: get("compressed_at")?.extract()?,
+                done: get("done")?.extract()?,
+            },
+        })
+    }
+}
+
 /// The compiled engine behind `asm_rs.Simulation` (2D or 3D, chosen at construction).
 #[pyclass(module = "asm_rs._asm_rs", name = "_Simulation")]
 struct PySimulation {
@@ -301,7 +424,9 @@ impl PySimulation {
     #[staticmethod]
     #[pyo3(signature = (dim, n, pressure, phi, sizes, size_ratio, seed, max_compression_rate, equilibration_strain, start, accuracy=None))]
     #[allow(clippy::too_many_arguments)]
-    fn prepare(
+    /// The start of a preparation (asm_core::start; Ctrl-C stops it) and the
+    /// `_Preparation` that finishes it, one `advance` at a time.
+    fn start(
         py: Python<'_>,
         dim: usize,
         n: usize,
@@ -314,7 +439,7 @@ impl PySimulation {
         equilibration_strain: f64,
         start: &str,
         accuracy: Option<&Bound<'_, PyDict>>,
-    ) -> PyResult<Self> {
+    ) -> PyResult<(Self, PyPreparation)> {
         let err = |e| to_pyerr(py, e);
         let start = Start::from_name(start).ok_or_else(|| err(AsmError::invalid("start", format!("{start:?}"), "\"compression\" or \"near_jamming\"")))?;
         let target = match (pressure, phi) {
@@ -350,19 +475,39 @@ impl PySimulation {
             start,
             accuracy: accuracy_of(accuracy)?,
         };
-        let r: asm_core::Result<Box<dyn AnySim>> = py.detach(|| match dim {
-            2 => Ok(Box::new(prepare::<2>(&params)?) as Box<dyn AnySim>),
-            3 => Ok(Box::new(prepare::<3>(&params)?) as Box<dyn AnySim>),
+        fn go<const D: usize>(p: &PrepareParams, hook: Interrupt) -> asm_core::Result<(Box<dyn AnySim>, Preparation)>
+        where
+            Dim<D>: BroadPhase,
+        {
+            let (mut sim, prep) = asm_core::start::<D>(p, Some(hook))?;
+            sim.set_interrupt(None);
+            Ok((Box::new(sim), prep))
+        }
+        let (hook, slot) = signal_interrupt();
+        let r = py.detach(|| match dim {
+            2 => go::<2>(&params, hook),
+            3 => go::<3>(&params, hook),
             d => Err(AsmError::invalid("dim", d, "2 or 3")),
         });
-        Ok(PySimulation { inner: r.map_err(err)? })
+        let (inner, prep) = finish(py, r, &slot)?;
+        Ok((PySimulation { inner }, PyPreparation { inner: prep }))
     }
 
-    /// This state brought to another pressure and equilibrated (asm_core::prepare_from),
-    /// releasing the GIL.
-    fn prepare_from(&mut self, py: Python<'_>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> PyResult<()> {
+    /// Starts bringing this state to another pressure (asm_core::start_from); `advance`
+    /// finishes it.
+    fn start_from(&mut self, py: Python<'_>, pressure: f64, max_compression_rate: f64, equilibration_strain: f64) -> PyResult<PyPreparation> {
         let inner = &mut self.inner;
-        py.detach(|| inner.prepare_from(pressure, max_compression_rate, equilibration_strain)).map_err(|e| to_pyerr(py, e))
+        let prep = py.detach(|| inner.start_from(pressure, max_compression_rate, equilibration_strain)).map_err(|e| to_pyerr(py, e))?;
+        Ok(PyPreparation { inner: prep })
+    }
+
+    /// One chunk of the preparation `prep` (asm_core::Preparation::advance), interruptible by
+    /// Ctrl-C; returns the stage it is in afterwards.
+    fn advance(&mut self, py: Python<'_>, prep: &mut PyPreparation) -> PyResult<&'static str> {
+        let mut p = prep.inner;
+        let r = interruptible(py, &mut self.inner, |sim| sim.advance(&mut p));
+        prep.inner = p;
+        Ok(r?.name())
     }
 
     /// Restarts the strain count and the event log.
@@ -370,10 +515,9 @@ impl PySimulation {
         self.inner.reset_log()
     }
 
-    /// Advances by `strain`, releasing the GIL.
+    /// Advances by `strain`, releasing the GIL; Ctrl-C stops it at the next step.
     fn run(&mut self, py: Python<'_>, strain: f64) -> PyResult<()> {
-        let inner = &mut self.inner;
-        py.detach(|| inner.run(strain)).map_err(|e| to_pyerr(py, e))
+        interruptible(py, &mut self.inner, |sim| sim.run(strain))
     }
 
     #[getter]
@@ -492,8 +636,7 @@ impl PySimulation {
     }
     /// Advances until the accumulated strain reaches `target`, releasing the GIL.
     fn run_to(&mut self, py: Python<'_>, target: f64) -> PyResult<()> {
-        let inner = &mut self.inner;
-        py.detach(|| inner.run_to(target)).map_err(|e| to_pyerr(py, e))
+        interruptible(py, &mut self.inner, |sim| sim.run_to(target))
     }
     /// Re-solves on the current network and empties the caches (see the core's docs).
     fn canonicalize(&mut self, py: Python<'_>) -> PyResult<()> {
@@ -735,6 +878,7 @@ fn flat2<'py>(py: Python<'py>, v: Vec<f64>, d: usize) -> PyResult<Bound<'py, PyA
 #[pymodule]
 fn _asm_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySimulation>()?;
+    m.add_class::<PyPreparation>()?;
     m.add_function(wrap_pyfunction!(accuracy_preset, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

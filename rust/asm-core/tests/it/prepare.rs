@@ -60,3 +60,36 @@ fn near_jamming_start_is_at_its_pressure_without_overlaps() {
         }
     }
 }
+
+/// An interrupt stops `run` between two steps with `Interrupted`, at a valid state that runs
+/// on; a preparation advanced chunk by chunk, one of them interrupted and resumed from its
+/// last state, ends at its target.
+#[test]
+fn interrupt_stops_between_steps_and_the_state_runs_on() {
+    use asm_core::{start, AsmError, Interrupt, Stage};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Arc;
+    let params = PrepareParams { n: 64, target: Target::Pressure(10.0), seed: 3, equilibration_strain: 0.03, ..PrepareParams::default() };
+    let polls = Arc::new(AtomicUsize::new(0));
+    let counter = polls.clone();
+    // asks to stop at the 40th poll
+    let stop: Interrupt = Arc::new(move || counter.fetch_add(1, Ordering::SeqCst) >= 40);
+    let (mut sim, mut prep) = start::<2>(&params, None).unwrap();
+    assert_eq!(prep.stage(), Stage::Compression);
+    sim.set_interrupt(Some(stop));
+    let stopped = loop {
+        match prep.advance(&mut sim) {
+            Ok(Stage::Done) => panic!("finished before the interrupt"),
+            Ok(_) => {}
+            Err(e) => break e,
+        }
+    };
+    let AsmError::Interrupted { strain } = stopped else { panic!("{stopped}") };
+    assert_eq!(strain, sim.strain());
+    assert_eq!(polls.load(Ordering::SeqCst), 41);
+    sim.set_interrupt(None);
+    prep.finish(&mut sim).unwrap();
+    assert!((sim.pressure() / 10.0 - 1.0).abs() < 1e-9, "p = {}", sim.pressure());
+    assert!(sim.contact_gaps().iter().all(|&h| h > -1e-9), "overlap");
+    assert_eq!(sim.strain(), 0.0);
+}
