@@ -4,8 +4,6 @@ N frictionless hard disks or spheres in a viscous solvent under simple shear, ov
 with exact hard contacts; every collision is an event with its linear-response observables.
 """
 
-from __future__ import annotations
-
 from . import errors
 from ._asm_rs import __version__
 from ._progress import PrepareProgress
@@ -13,7 +11,7 @@ from ._simulation import Accuracy, Simulation, accuracy_preset
 from .runner import info, read_table, run_scene
 from .scene import Scene
 from .sweeps import Sweep, scan, sweep
-from .errors import AsmError, InputError, NumericalError, OverlapError, UnreachableError
+from .errors import AsmError, InputError, MissingDependencyError, NumericalError, OverlapError, UnreachableError
 
 __all__ = [
     "__version__",
@@ -21,6 +19,7 @@ __all__ = [
     "accuracy_preset",
     "AsmError",
     "InputError",
+    "MissingDependencyError",
     "NumericalError",
     "OverlapError",
     "PrepareProgress",

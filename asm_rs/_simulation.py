@@ -13,6 +13,7 @@ import pyarrow as pa
 import scipy.sparse as sp
 
 from . import _asm_rs
+from ._events import event_table
 from ._progress import PrepareProgress, print_progress
 from .errors import InputError
 
@@ -58,25 +59,6 @@ class Accuracy(TypedDict, total=False):
     skin: float
     solver_tol: float
     solver: Solver
-
-
-EVENT_SCHEMA = pa.schema(
-    [
-        ("id", pa.int64()),
-        ("kind", pa.string()),
-        ("strain", pa.float64()),
-        ("i", pa.int64()),
-        ("k", pa.int64()),
-        ("v_coll", pa.float64()),
-        ("f_coll", pa.float64()),
-        ("omega_v", pa.float64()),
-        ("omega_c", pa.float64()),
-        ("delta_sigma", pa.float64()),
-        ("singular", pa.bool_()),
-        ("n_opened", pa.int64()),
-        ("f_open", pa.list_(pa.float64())),
-    ]
-)
 
 
 def _float_array(value: object, field: str, ndim: int) -> npt.NDArray[np.float64]:
@@ -222,6 +204,8 @@ class Simulation:
             raise InputError(f"invalid seed = {seed!r}: allowed is an integer in [0, 2**64)")
         p = None if pressure is None else _finite_number(pressure, "pressure")
         f = None if phi is None else _finite_number(phi, "phi")
+        if (p is None) == (f is None):
+            raise InputError(f"invalid pressure/phi = {pressure!r}/{phi!r}: allowed is exactly one of pressure and phi")
         sim, prep = _asm_rs._Simulation.start(
             int(dim),
             int(n),
@@ -415,33 +399,28 @@ class Simulation:
         return sp.csr_matrix((vals, (rows, cols)), shape=shape)
 
     def events(self) -> pa.Table:
-        """One row per event so far: ``kind`` ("collision" or "opening"), ``strain``, the pair
-        ``i``, ``k`` and, for collisions (null for openings), ``v_coll`` (negative:
-        approaching), ``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma`` (null when not
-        computed, see :meth:`set_observe`, or when ``singular``), ``singular`` (the collision
-        closes a state of self-stress, so its linear response does not exist), ``n_opened`` and
-        ``f_open`` (forces of the opened contacts just before the collision)."""
-        c = self._sim.event_columns()
-        coll = c["is_collision"]
-        mask = ~coll
-        cols: dict[str, pa.Array] = {
-            "id": pa.array(c["id"]),
-            "kind": pa.array(np.where(coll, "collision", "opening").tolist(), pa.string()),
-            "strain": pa.array(c["strain"]),
-            "i": pa.array(c["i"]),
-            "k": pa.array(c["k"]),
-        }
-        for name in ("v_coll", "f_coll", "omega_v", "omega_c", "delta_sigma", "singular", "n_opened"):
-            values = c[name]
-            cols[name] = pa.array(values, mask=mask | np.isnan(values) if values.dtype.kind == "f" else mask)
-        cols["f_open"] = pa.array([v if is_c else None for v, is_c in zip(c["f_open"], coll)], pa.list_(pa.float64()))
-        return pa.Table.from_pydict(cols, schema=EVENT_SCHEMA)
+        """One row per event logged so far (see :meth:`reset_log`, :meth:`take_events`), in the
+        event schema (``asm_rs._events.EVENT_SCHEMA``; each column defined in
+        ``docs/observables.md``): ``id``, ``kind`` ("collision" or "opening"), ``collision``
+        (running number of the collisions), ``strain``, the pair ``i``, ``k``; for collisions
+        ``v_coll`` (negative: approaching), the linear response ``f_coll``, ``omega_v``,
+        ``omega_c``, ``delta_sigma`` and ``singular`` (null where not computed, see
+        :meth:`set_observe`; all but ``singular`` null when ``singular``), the contacts it
+        opened ``n_opened``, ``open_i``, ``open_k``, ``f_open``, and the state just before it
+        (``pressure`` … ``n_contacts``, null unless ``pre_state_every`` asked for it). The
+        same columns as a run folder's ``collisions`` table."""
+        return self._table(self._sim.event_columns(take=False))
 
-    def take_events(self) -> dict[str, object]:
-        """Removes the events logged so far from the simulation and returns their raw columns
-        (NumPy arrays, NaN where a value was not computed), for writers that stream them out;
-        ids go on counting."""
-        return dict(self._sim.event_columns(take=True))
+    def take_events(self) -> pa.Table:
+        """:meth:`events`, removing them from the log (ids and collision numbers go on
+        counting), for writers that stream events out."""
+        return self._table(self._sim.event_columns(take=True), taken=True)
+
+    def _table(self, c: dict[str, npt.NDArray[np.generic]], taken: bool = False) -> pa.Table:
+        n = int(np.count_nonzero(np.asarray(c["is_collision"], dtype=bool)))
+        # the log's collisions so far, less those in this table (taken: already removed)
+        first = self._sim.n_collisions - n
+        return event_table(c, self.dim, first)
 
     @property
     def n_events(self) -> int:
@@ -462,8 +441,13 @@ class Simulation:
         return self
 
     def run_to(self, strain: float) -> Simulation:
-        """Advances until the accumulated strain reaches ``strain``. Returns ``self``."""
-        self._sim.run_to(_finite_number(strain, "strain"))
+        """Advances until the accumulated strain reaches ``strain`` (≥ the current strain).
+        Returns ``self``."""
+        target = _finite_number(strain, "strain")
+        if target < self.strain:
+            raise InputError(f"invalid strain = {target!r}: below the current strain {self.strain!r}; "
+                             "allowed is a strain >= the current one (run_to does not go back)")
+        self._sim.run_to(target)
         return self
 
     def rattlers(self) -> npt.NDArray[np.bool_]:
@@ -507,5 +491,5 @@ class Simulation:
     def __repr__(self) -> str:
         return (
             f"Simulation(dim={self.dim}, n={self.n}, ensemble={self.ensemble!r}, strain={self.strain:.6g}, "
-            f"phi={self.packing_fraction:.6g}, p={self.pressure:.6g}, contacts={len(self.forces)})"
+            f"phi={self.packing_fraction:.6g}, p={self.pressure + 0.0:.6g}, contacts={len(self.forces)})"
         )

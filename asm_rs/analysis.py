@@ -1,4 +1,4 @@
-"""From event tables to the scaling fits of the seed paper (DESIGN §6).
+"""From event tables to the scaling fits of the seed paper (docs/observables.md).
 
 Tables go in as polars DataFrames or LazyFrames or pyarrow Tables; results come out as
 pyarrow Tables (ready for Parquet or CSV). Rows whose columns in use are null or not finite
@@ -59,7 +59,7 @@ class Prediction(NamedTuple):
 
 _DZ = (1 + THETA) / (4 + 2 * THETA)
 
-#: The seed's predicted exponents (DESIGN §6), under the keys :func:`exponent_table` takes.
+#: The seed's predicted exponents (docs/observables.md), under the keys :func:`exponent_table` takes.
 SEED_PREDICTIONS: Mapping[str, Prediction] = MappingProxyType(
     {
         "delta_z ~ p": Prediction("δz ~ p^b", -_DZ, "−(1+θ)/(4+2θ) ≈ −0.30"),
@@ -502,7 +502,7 @@ class Coordination(NamedTuple):
 
 
 def delta_z(n: int, contacts: npt.ArrayLike, dim: int) -> Coordination:
-    """δz = 2D − z of the rattler-free particles, with raw and rattler-free z (DESIGN §6)."""
+    """δz = 2D − z of the rattler-free particles, with raw and rattler-free z (docs/observables.md)."""
     rat = rattlers(n, contacts, dim)
     c = _contacts(contacts, int(n))
     n_rf = int(n) - int(rat.sum())

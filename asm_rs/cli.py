@@ -57,6 +57,10 @@ def _reproduce(a: argparse.Namespace) -> int:
         return 2
     res = reproduce(a.sweep, a.out, quick=a.quick, client=a.scheduler, processes=a.processes, progress=not a.quiet)
     if not a.quiet:
+        if a.quick:
+            from .reproduce import QUICK_CAVEAT
+
+            print(f"{QUICK_CAVEAT[0].upper()}{QUICK_CAVEAT[1:]}: the exponents below come from it.\n")
         print(to_markdown(res["exponents"]))
         print(f"\ntables in {a.out}/analysis, figures in {a.out}/figures")
     return 0

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["AsmError", "InputError", "OverlapError", "UnreachableError", "NumericalError"]
+__all__ = ["AsmError", "InputError", "MissingDependencyError", "OverlapError", "UnreachableError", "NumericalError"]
 
 
 class AsmError(Exception):
@@ -26,3 +26,15 @@ class UnreachableError(InputError):
 class NumericalError(AsmError, RuntimeError):
     """A step could not be completed to the requested accuracy (the state is left as it was
     at the last resolved event)."""
+
+
+class MissingDependencyError(AsmError, ModuleNotFoundError):
+    """An optional package that a feature needs is not installed; the message names it and
+    the command that installs it."""
+
+    def __init__(self, package: str, feature: str, extra: str) -> None:
+        super().__init__(
+            f"{feature} need {package}, which is not installed: in a clone run "
+            f"`.venv/bin/pip install -e .[{extra}]`, elsewhere `pip install asm-rs[{extra}]`"
+        )
+        self.name = package

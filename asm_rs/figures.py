@@ -18,13 +18,47 @@ def _plt() -> Any:
     try:
         import matplotlib
     except ImportError:
-        from .errors import InputError
+        from .errors import MissingDependencyError
 
-        raise InputError("invalid figures: matplotlib is not installed; allowed with `pip install asm-rs[plot]`") from None
+        raise MissingDependencyError("matplotlib", "figures", "plot") from None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+#: Axis labels of the per-pressure columns (math text); other names are shown as they are.
+LABELS = {
+    "p": "pressure $p$",
+    "delta_z": r"$\delta z = 2D - z$",
+    "omega_c": r"$\Omega_c$",
+    "omega_v": r"$\Omega_v$",
+    "f_coll": r"$f_\mathrm{coll}$",
+    "f_open": r"$f_\mathrm{open}$",
+    "f_coll_opening": r"$f_\mathrm{coll}$ (collisions that open contacts)",
+    "rms_vna": r"$\langle V_\mathrm{na}^2 \rangle^{1/2}$",
+    "v_coll": r"$|v_\mathrm{coll}|$",
+    "omega_v*v_coll": r"$\Omega_v\,|v_\mathrm{coll}|$",
+    "f_coll/p": r"$f_\mathrm{coll} / p$",
+    "mu": r"$\mu = \sigma / p$",
+    "phi": r"$\phi$",
+}
+
+
+def _log_ticks(axis: Any) -> None:
+    """Log ticks at 1, 2 and 5 per decade, labelled, and unlabelled minor ticks: short
+    ranges get labels without the minor labels running into each other."""
+    from matplotlib.ticker import LogFormatterSciNotation, LogLocator, NullFormatter
+
+    axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(LogFormatterSciNotation(labelOnlyBase=False))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def _caption(fig: Any, caption: str) -> None:
+    if caption:
+        fig.text(0.5, 0.005, caption, ha="center", va="bottom", fontsize=8, color="0.3")
+    fig.tight_layout(rect=(0, 0.03 if caption else 0, 1, 1))
 
 
 def _min_image(d: np.ndarray, L: float, offset: float) -> np.ndarray:
@@ -98,12 +132,13 @@ def collision_snapshot(forces: pl.DataFrame, velocities: pl.DataFrame, path: str
 
 
 def loglog(table: pl.DataFrame, panels: Sequence[tuple[str, str, str] | tuple[str, str, str, bool]], path: str | Path, *,
-           fits: pl.DataFrame | None = None, ncols: int = 2) -> None:
+           fits: pl.DataFrame | None = None, ncols: int = 2, caption: str = "") -> None:
     """Log–log panels of per-pressure means with error bars: each panel is (x, y, title), or
     (x, y, title, False) for a linear y axis; a column ``<name>_sem`` is drawn as the error
     bar where present. With ``fits`` (columns
     x, y, exponent, prefactor, predicted), the fitted power law and the seed's slope through
-    the data's centre are drawn too."""
+    the data's centre are drawn too. Axes are labelled from :data:`LABELS`; ``caption`` (the
+    system, the seeds, quick mode) goes under the panels."""
     plt = _plt()
     n = len(panels)
     nrows = (n + ncols - 1) // ncols
@@ -125,18 +160,21 @@ def loglog(table: pl.DataFrame, panels: Sequence[tuple[str, str, str] | tuple[st
                     ax.plot(grid, gy * (grid / gx) ** float(pred), "--", color="tab:red", label=f"seed: slope {float(pred):.2f}")
                 ax.legend(fontsize=8)
         ax.set_xscale("log")
-        ax.set_yscale("log" if (logy or [True])[0] else "linear")
-        ax.set_xlabel(x)
-        ax.set_ylabel(y)
+        _log_ticks(ax.xaxis)
+        if (logy or [True])[0]:
+            ax.set_yscale("log")
+            _log_ticks(ax.yaxis)
+        ax.set_xlabel(LABELS.get(x, x))
+        ax.set_ylabel(LABELS.get(y, y))
         ax.set_title(title, fontsize=10)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
-    fig.tight_layout()
+    _caption(fig, caption)
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
-def curves(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *, xlabel: str, ylabel: str, title: str, logx: bool = True, logy: bool = True) -> None:
+def curves(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *, xlabel: str, ylabel: str, title: str, logx: bool = True, logy: bool = True, caption: str = "") -> None:
     """One curve per group (e.g. P(f/p) or D(ω) per pressure): label -> (x, y)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -145,12 +183,14 @@ def curves(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *
         ax.plot(x[m], y[m], "o-", ms=3, lw=1, label=label)
     if logx:
         ax.set_xscale("log")
+        _log_ticks(ax.xaxis)
     if logy:
         ax.set_yscale("log")
+        _log_ticks(ax.yaxis)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    _caption(fig, caption)
     fig.savefig(path, dpi=130)
     plt.close(fig)

@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 
 from . import analysis as an
 from .errors import InputError
+from .scene import Scene
 from .sweeps import Sweep, scan, sweep
 
 __all__ = ["QUICK", "analyse", "last_snapshots", "reproduce"]
@@ -78,7 +79,7 @@ def reproduce(
     failed = [r for r in summary.to_pylist() if r["state"] != "done"]
     if failed:
         raise InputError(f"invalid sweep: {len(failed)} run(s) did not finish ({failed[0]['error']}); run the same command again to resume")
-    return analyse(out)
+    return analyse(out, quick=quick)
 
 
 def _blocks(df: pl.DataFrame, keys: list[str]) -> pl.DataFrame:
@@ -89,8 +90,9 @@ def _blocks(df: pl.DataFrame, keys: list[str]) -> pl.DataFrame:
     return pl.concat(parts)
 
 
-def analyse(out: str | Path) -> dict[str, pa.Table]:
-    """The per-pressure means, the exponent table and the figures of the sweep in ``out``."""
+def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
+    """The per-pressure means, the exponent table and the figures of the sweep in ``out``;
+    ``quick`` marks the figures as the quick mode's (short runs, not for publication)."""
     out = Path(out)
     coll = scan(out, "collisions").collect()
     if "p" not in coll.columns:
@@ -208,7 +210,7 @@ def analyse(out: str | Path) -> dict[str, pa.Table]:
     for name, t in (("per_pressure", per_p), ("exponents", table)):
         _write_csv(t, adir / f"{name}.csv")
         (adir / f"{name}.md").write_text(an.to_markdown(t) + "\n", encoding="utf-8")
-    _figures(out, fdir, fits, per_p, forces, spectra)
+    _figures(out, fdir, fits, per_p, forces, spectra, caption(out, quick))
     return {"per_pressure": per_p, "exponents": table, "fits": pa.concat_tables([f.fit.append_column("quantity", pa.array([k])) for k, f in fits.items()])}
 
 
@@ -287,7 +289,19 @@ def _write_csv(t: pa.Table, path: Path) -> None:
         w.writerows(zip(*(t.column(c).to_pylist() for c in t.column_names)))
 
 
-def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Table, forces: Mapping[float, np.ndarray], spectra: Mapping[float, np.ndarray]) -> None:
+QUICK_CAVEAT = "quick mode: N = 128 and short runs, far from stationary; a test of the pipeline, not for publication"
+
+
+def caption(out: Path, quick: bool) -> str:
+    """What the figures of the sweep in ``out`` show: dimension, N, seeds, and quick mode."""
+    scenes = [Scene.load(p) for p in sorted(Path(out).glob("runs/**/scene.toml"))]
+    join = lambda v: ", ".join(str(x) for x in sorted(v))  # noqa: E731
+    text = (f"{join({s.system.dim for s in scenes})}D, N = {join({s.system.n for s in scenes})}, "
+            f"seeds {join({s.system.seed for s in scenes})}, {len(scenes)} runs")
+    return f"{text}; {QUICK_CAVEAT}" if quick else text
+
+
+def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Table, forces: Mapping[float, np.ndarray], spectra: Mapping[float, np.ndarray], caption: str) -> None:
     from . import figures
 
     # each fit's line, under the names of its key "y ~ x"
@@ -305,24 +319,24 @@ def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Tabl
         pl.col("omega_v_times_v").alias("omega_v*v_coll"),
     )
     figures.loglog(t, [("f_coll_opening", "f_open", "Fig. 2a: f_open vs f_coll (collisions that open contacts)"), ("rms_vna", "v_coll", "Fig. 2b: |v_coll| vs V_na")],
-                   fdir / "fig2.png", fits=fit_rows)
+                   fdir / "fig2.png", fits=fit_rows, caption=caption)
     figures.loglog(t, [("delta_z", "omega_c", "Fig. 3a: Ω_c vs δz"), ("delta_z", "omega_v", "Fig. 3b: Ω_v vs δz"),
-                       ("omega_v*v_coll", "f_coll", "Fig. 3c: f_coll vs Ω_v·v_coll"), ("omega_c", "f_coll/p", "Fig. 3d: f_coll/p vs Ω_c")],
-                   fdir / "fig3.png", fits=fit_rows)
+                       ("omega_v*v_coll", "f_coll", "Fig. 3c: f_coll vs Ω_v·|v_coll| (f_coll = Ω_v|v_coll| per collision)"), ("omega_c", "f_coll/p", "Fig. 3d: f_coll/p vs Ω_c")],
+                   fdir / "fig3.png", fits=fit_rows, caption=caption)
     figures.loglog(t, [("p", "delta_z", "δz vs p"), ("p", "mu", "μ vs p"), ("p", "phi", "φ vs p", False), ("p", "f_coll", "f_coll vs p")],
-                   fdir / "vs_pressure.png", fits=fit_rows)
+                   fdir / "vs_pressure.png", fits=fit_rows, caption=caption)
     if forces:
         curves = {}
         for p, fp in forces.items():
             h = an.force_distribution(fp, 1.0, bins=40)
             curves[f"p = {p:g}"] = (h["center"].to_numpy(), h["density"].to_numpy())
-        figures.curves(curves, fdir / "force_distribution.png", xlabel="f / p", ylabel="P(f / p)", title="force distribution (rattler-free networks of the last snapshots)")
+        figures.curves(curves, fdir / "force_distribution.png", xlabel="f / p", ylabel="P(f / p)", title="force distribution (rattler-free networks of the last snapshots)", caption=caption)
     if spectra:
         curves = {}
         for p, lam in spectra.items():
             d = an.density_of_states(lam, bins=30)
             curves[f"p = {p:g}"] = (d["center"].to_numpy(), d["density"].to_numpy())
-        figures.curves(curves, fdir / "density_of_states.png", xlabel="ω", ylabel="D(ω)", title="spectrum of N (rattler-free network, newest snapshot with one)")
+        figures.curves(curves, fdir / "density_of_states.png", xlabel="ω", ylabel="D(ω)", title="spectrum of N (rattler-free network, newest snapshot with one)", caption=caption)
     if (out / "response_forces").is_dir() and "z" not in scan(out, "response_velocities").collect_schema().names():
         rf = scan(out, "response_forces").collect()
         rv = scan(out, "response_velocities").collect()

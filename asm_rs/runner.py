@@ -43,6 +43,7 @@ import pyarrow.parquet as pq
 
 from ._asm_rs import _Preparation, __version__
 from ._progress import mmss, progress_line
+from ._events import event_table
 from ._simulation import Simulation
 from .errors import AsmError, InputError
 from .scene import Scene
@@ -255,7 +256,7 @@ class _Run:
     # ------------------------------------------------------------------ tables
 
     def _events(self) -> None:
-        c = self.sim.take_events()
+        c = self.sim._sim.event_columns(take=True)
         coll = np.asarray(c["is_collision"], dtype=bool)
         o = self.scene.observables
         if "openings" in self.tables:
@@ -273,43 +274,15 @@ class _Run:
         self.n_collisions += len(idx)
         if "collisions" in self.tables and o.collisions is not None:
             sel = idx[numbers % o.collisions.every == 0]
-            self.tables["collisions"].append(self._collision_rows(c, sel, numbers[numbers % o.collisions.every == 0]))
+            self.tables["collisions"].append(self._collision_rows(c, sel, self.n_collisions - len(idx)))
         if "response_forces" in self.tables:
             self._fields(c, idx)
 
-    def _collision_rows(self, c: dict[str, Any], sel: np.ndarray, numbers: np.ndarray) -> pa.Table:
+    def _collision_rows(self, c: dict[str, Any], sel: np.ndarray, first: int) -> pa.Table:
         o = self.scene.observables.collisions
         assert o is not None
-        col = lambda name: pa.array(np.asarray(c[name])[sel])  # noqa: E731
-        lists = lambda name, t: pa.array([c[name][j] for j in sel], pa.list_(t))  # noqa: E731
-        d: dict[str, pa.Array] = {
-            "id": col("id"),
-            "collision": pa.array(numbers.astype(np.int64)),
-            "strain": col("strain"),
-            "i": col("i"),
-            "k": col("k"),
-            "v_coll": col("v_coll"),
-        }
-        if o.response:
-            for name in ("f_coll", "omega_v", "omega_c", "delta_sigma"):
-                d[name] = pa.array(np.asarray(c[name])[sel], from_pandas=True)  # NaN (singular) -> null
-            d["singular"] = col("singular")
-        d["n_opened"] = col("n_opened")
-        d["open_i"] = lists("open_i", pa.int64())
-        d["open_k"] = lists("open_k", pa.int64())
-        d["f_open"] = lists("f_open", pa.float64())
-        if o.pre_state:
-            dim = self.scene.system.dim
-            for name in ("pressure", "shear_stress", "z", "z_rattler_free"):
-                d[name] = col(name)
-            # null where every particle is a rattler (no network to measure δz on)
-            z_rf = np.asarray(c["z_rattler_free"])[sel]
-            d["delta_z"] = pa.array(np.where(z_rf > 0, 2.0 * dim - z_rf, np.nan), from_pandas=True)
-            d["n_rattlers"] = pa.array(np.asarray(c["n_rattlers"])[sel].astype(np.int64))
-            d["f_min"] = col("f_min")
-            d["rms_vna"] = col("rms_vna")
-            d["n_contacts"] = pa.array(np.asarray(c["n_contacts"])[sel].astype(np.int64))
-        return pa.table(d)
+        groups = ("event",) + (("response",) if o.response else ()) + (("pre_state",) if o.pre_state else ())
+        return event_table(c, self.scene.system.dim, first, sel, groups, kind=False)
 
     def _fields(self, c: dict[str, Any], idx: np.ndarray) -> None:
         axes = "xyz"[: self.scene.system.dim]
@@ -620,6 +593,8 @@ def run_scene(
     """
     out = Path(out)
     if resume:
+        if not out.is_dir():
+            raise InputError(f"invalid run folder = {str(out)!r}: it does not exist; allowed is a folder made by a run")
         if not (out / "scene.toml").is_file():
             raise InputError(f"invalid run folder = {str(out)!r}: no scene.toml there; allowed is a folder made by a run")
         scene = Scene.load(out / "scene.toml")
@@ -646,14 +621,17 @@ def run_scene(
         _status(out, wall_seconds=round(wall0 + time.monotonic() - t_start, 3), **kw)
 
     if resume and (out / "checkpoint.npz").is_file():
+        st = json.loads((out / "status.json").read_text())
+        if st.get("state") == "done":
+            if progress:
+                sys.stderr.write(f"the run in {out} is done (strain {st.get('strain', 0.0):.6g}); nothing to resume\n")
+            return out
         sim, meta = _load_checkpoint(out)
         run = _Run(scene, out, sim, meta["parts"], meta)
         for table in run.tables.values():
             table.truncate()
-        st = json.loads((out / "status.json").read_text())
         wall0 = float(st.pop("wall_seconds", 0.0))
-        if st.get("state") != "done":
-            status(**{**st, "resumes": [*st.get("resumes", []), sim.strain]})
+        status(**{**st, "resumes": [*st.get("resumes", []), sim.strain]})
     else:
         for name in TABLES:
             shutil.rmtree(table_dir(out, name), ignore_errors=True)

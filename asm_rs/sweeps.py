@@ -51,7 +51,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from .errors import InputError
+from .errors import InputError, MissingDependencyError
 from ._progress import mmss, progress_line
 from .runner import _status, _write_atomic, info, run_scene
 from .scene import Scene, _toml_value, tomllib
@@ -456,10 +456,7 @@ class _Dask:
         try:
             import distributed
         except ImportError:
-            raise InputError(
-                "invalid client: Dask is not installed; allowed is a distributed.Client or a scheduler "
-                "address with `pip install asm-rs[dask]`"
-            ) from None
+            raise MissingDependencyError("distributed", "sweeps on a Dask cluster (client=)", "dask") from None
         self.own = isinstance(client, str)
         self.client = distributed.Client(client) if self.own else client
 

@@ -1,5 +1,7 @@
 """Bad input raises asm_rs.InputError (an AsmError and a ValueError) naming the field."""
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -116,3 +118,37 @@ def test_accuracy_values_of_a_wrong_type(acc, field):
 
 def test_prepare_bad_start():
     raises_naming("start", asm_rs.Simulation.prepare, dim=2, n=16, pressure=10.0, seed=0, start="jammed")
+
+
+def test_missing_optional_dependency_names_the_fix(monkeypatch):
+    """Without matplotlib the figures raise MissingDependencyError (a ModuleNotFoundError),
+    naming the package and the install command, not an InputError."""
+    import polars as pl
+
+    from asm_rs import figures
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(asm_rs.MissingDependencyError, match=r"matplotlib.*pip install -e \.\[plot\]") as e:
+        figures.collision_snapshot(pl.DataFrame(), pl.DataFrame(), "x.png")
+    assert isinstance(e.value, ModuleNotFoundError) and e.value.name == "matplotlib"
+
+
+def test_small_things_a_user_reads():
+    """Messages in Python terms, and no silent no-ops."""
+    with pytest.raises(asm_rs.InputError, match=r"pressure/phi = 100.0/0.8: allowed is exactly one") as e:
+        asm_rs.Simulation.prepare(dim=2, n=16, pressure=100.0, phi=0.8, seed=0)
+    assert "Some(" not in str(e.value)
+    sim = asm_rs.Simulation.prepare(dim=2, n=16, pressure=10.0, seed=0, equilibration_strain=0.01)
+    sim.run(0.01)
+    with pytest.raises(asm_rs.InputError, match="below the current strain"):
+        sim.run_to(0.005)
+    assert "annotations" not in dir(asm_rs)
+    assert "p=-0" not in repr(asm_rs.Simulation.from_state([[1.0, 1.0], [3.0, 3.0]], [0.5, 0.5], 10.0))
+
+
+def test_jam_at_constant_volume_says_what_happened():
+    """A constant-volume state near jamming that the shear jams: the error says so, with the
+    packing fraction and the last pressure, and names the ways on."""
+    sim = asm_rs.Simulation.prepare(dim=2, n=16, phi=0.828, seed=1, equilibration_strain=0.0)
+    with pytest.raises(asm_rs.NumericalError, match=r"jammed at constant volume \(phi 0\.828000, last pressure .*constant pressure.*lower phi"):
+        sim.run(0.1)

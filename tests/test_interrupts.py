@@ -174,6 +174,10 @@ def test_cli_ctrl_c_records_where_it_stopped_and_resumes(tmp_path, phase):
     assert r.returncode == 0, r.stderr
     st = status(out)
     assert st["state"] == "done" and st["strain"] == pytest.approx(SLOW.run.strain)
+    r = cli("run", "--resume", str(out))
+    assert r.returncode == 0 and "is done" in r.stderr and "[" not in r.stderr  # no empty bar
+    r = cli("run", "--resume", str(tmp_path / "nowhere"))
+    assert r.returncode == 1 and "does not exist" in r.stderr
     import polars as pl
 
     c = pl.read_parquet(out / "collisions")

@@ -302,3 +302,26 @@ def test_equilibration_killed_halfway_resumes_bit_for_bit(tmp_path):
     st = json.loads((out / "status.json").read_text())
     assert st["state"] == "done" and st["equilibration_resumes"] and not (out / "equilibration.npz").exists()
     assert_tables_identical(read_all(ref), read_all(out))
+
+
+def test_one_event_schema_in_events_and_the_collisions_table(full_run):
+    """Simulation.events() and the run folder's collisions table share one schema: the table
+    is the collision rows without `kind`; the pre-collision state asked for with
+    set_observe(pre_state_every=1) is in events() under the same names."""
+    from asm_rs._events import EVENT_SCHEMA
+
+    table = pq.read_table(full_run / "collisions").schema.remove_metadata()
+    assert table == pa.schema([f for f in EVENT_SCHEMA if f.name != "kind"])
+    sim = asm_rs.Simulation.prepare(dim=2, n=64, pressure=10.0, seed=3, equilibration_strain=0.01)
+    sim.set_observe(response_every=1, pre_state_every=1)
+    sim.run(0.02)
+    ev = sim.events()
+    assert ev.schema == EVENT_SCHEMA
+    coll = pl.from_arrow(ev).filter(pl.col("kind") == "collision")
+    assert coll.height > 0 and coll["pressure"].null_count() == 0 and coll["f_coll"].null_count() == 0
+    assert coll["collision"].to_list() == list(range(coll.height))
+    taken = sim.take_events()
+    assert taken.schema == EVENT_SCHEMA and taken.num_rows == ev.num_rows and sim.events().num_rows == 0
+    sim.run(0.005)
+    later = pl.from_arrow(sim.events()).filter(pl.col("kind") == "collision")
+    assert later["collision"].min() == coll.height  # numbers go on counting after a take

@@ -39,7 +39,7 @@ pub enum EventKind {
     Opening,
 }
 
-/// One event, with the linear-response observables of DESIGN §2 for collisions.
+/// One event, with the linear-response observables of docs/observables.md §2 for collisions.
 #[derive(Clone, Debug)]
 pub struct Event {
     /// Number of the event in the simulation's log, from 0 (kept across checkpoints).
@@ -644,6 +644,10 @@ where
     pub fn n_events(&self) -> u64 {
         self.n_events
     }
+    /// Collisions logged since the log started (taken or not).
+    pub fn n_collisions(&self) -> u64 {
+        self.n_collisions
+    }
     /// What is measured at collisions.
     pub fn observe(&self) -> Observe {
         self.observe
@@ -652,7 +656,7 @@ where
     pub fn set_observe(&mut self, observe: Observe) {
         self.observe = observe;
     }
-    /// Rattler flags of the particles for the current contacts (DESIGN §6).
+    /// Rattler flags of the particles for the current contacts (docs/observables.md §1).
     pub fn rattlers(&self) -> Vec<bool> {
         rattlers(self.pos.len(), &self.contacts, D)
     }

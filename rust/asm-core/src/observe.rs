@@ -5,7 +5,7 @@
 /// collision of the log, which starts again after a preparation), 0 for never.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Observe {
-    /// Linear response of DESIGN §2: f_coll, Ω_v, Ω_c, Δσ (one refined solve each).
+    /// Linear response of docs/observables.md §2: f_coll, Ω_v, Ω_c, Δσ (one refined solve each).
     pub response_every: u64,
     /// The state just before the collision ([`PreState`]).
     pub pre_state_every: u64,
@@ -41,7 +41,7 @@ pub struct PreState {
     pub n_contacts: u64,
     /// Coordination 2N_c/N over all particles.
     pub z: f64,
-    /// Coordination 2N_c'/N' with rattlers removed (DESIGN §6).
+    /// Coordination 2N_c'/N' with rattlers removed (docs/observables.md §1).
     pub z_rattler_free: f64,
     /// Number of rattlers.
     pub n_rattlers: u64,
@@ -72,7 +72,7 @@ pub struct Fields {
 }
 
 /// Rattlers: particles left with fewer than D + 1 contacts when such particles are removed
-/// recursively (DESIGN §6). Returns one flag per particle.
+/// recursively (docs/observables.md §1). Returns one flag per particle.
 pub fn rattlers(n: usize, contacts: &[(u32, u32)], dim: usize) -> Vec<bool> {
     let mut adj: Vec<Vec<u32>> = vec![Vec::new(); n];
     for &(i, k) in contacts {

@@ -103,6 +103,7 @@ trait AnySim: Send + Sync {
     fn observe(&self) -> Observe;
     fn set_observe(&mut self, o: Observe);
     fn n_events(&self) -> u64;
+    fn n_collisions(&self) -> u64;
     fn rattlers(&self) -> Vec<bool>;
     fn canonicalize(&mut self) -> asm_core::Result<()>;
     fn save(&self) -> SavedState;
@@ -199,6 +200,9 @@ where
     }
     fn n_events(&self) -> u64 {
         Simulation::n_events(self)
+    }
+    fn n_collisions(&self) -> u64 {
+        Simulation::n_collisions(self)
     }
     fn rattlers(&self) -> Vec<bool> {
         Simulation::rattlers(self)
@@ -655,6 +659,10 @@ impl PySimulation {
     #[getter]
     fn n_events(&self) -> u64 {
         self.inner.n_events()
+    }
+    #[getter]
+    fn n_collisions(&self) -> u64 {
+        self.inner.n_collisions()
     }
     fn rattlers<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
         PyArray1::from_vec(py, self.inner.rattlers())

@@ -167,7 +167,7 @@ where
         let mut fields = None;
         let mut singular = false;
         if Observe::due(self.observe.response_every, index) || want_fields {
-            // linear response on the network with every old contact kept (DESIGN §2)
+            // linear response on the network with every old contact kept (docs/observables.md §2)
             let geo = self.geometry(&self.pos, self.bx, &cand);
             let mut e = vec![0.0; cand.len()];
             e[at] = 1.0;

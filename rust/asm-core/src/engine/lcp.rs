@@ -16,7 +16,7 @@ where
     /// One proximal step on the active contacts of a pattern, with factor `j` of $N + \rho I$:
     /// the minimiser $z$ of $\tfrac12 z^\top (N + \rho I) z + z^\top(\gamma + \kappa r - \rho c)$ on the
     /// active set (zero where masked), for the centre `c` (forces) and `kc` (its κ). At constant
-    /// pressure κ is the one that makes $p = p^*$ on this set (DESIGN §1), capped at
+    /// pressure κ is the one that makes $p = p^*$ on this set (docs/observables.md §1), capped at
     /// −`max_compression_rate`. Computed in residual form, $z = c + \delta$, so that round-off
     /// scales with the residual at the centre and not with $1/\rho$ (a singular $N$).
     pub(super) fn prox_step(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, c: &[f64], kc: f64) -> (Vec<f64>, f64) {

@@ -152,10 +152,17 @@ where
             let (t_est, trial) = match self.integrate(dt, dt > dt_floor, &free0, ftol, eh, &mut shortened_by) {
                 Attempt::Unsolvable => {
                     if dt <= dt_floor {
-                        return Err(AsmError::Numerical {
-                            strain: self.strain,
-                            what: "the contact network admits no solution even over the smallest step".into(),
-                        });
+                        let what = match self.ensemble {
+                            Ensemble::Volume => format!(
+                                "the system jammed at constant volume (phi {:.6}, last pressure {:.6e}, diverging): \
+                                 no finite forces keep every contact closed under the imposed shear; run at \
+                                 constant pressure (ensemble = \"pressure\") or at a lower phi",
+                                self.packing_fraction(),
+                                self.pressure()
+                            ),
+                            Ensemble::Pressure { .. } => "the contact network admits no solution even over the smallest step".into(),
+                        };
+                        return Err(AsmError::Numerical { strain: self.strain, what });
                     }
                     self.stats.rejected_steps += 1;
                     dt = (0.5 * dt).max(dt_floor);
