@@ -3,7 +3,8 @@ against the floor, side by side with another build, and the cost per unit strain
 
     python examples/bench.py [--baseline PYTHON] [--strain-b1 0.002] [--strain-3d 0.0001]
                              [--strain-b2 0.00005] [--policies]
-                             [--scaling 256,512,1024,4096,16384] [--skip-scaling]
+                             [--scaling 256,512,1024,4096,16384] [--prepare-max 1024]
+                             [--start compression|near_jamming] [--skip-scaling]
 
 States (read from `rust/asm-core/benches/states/`; missing ones are prepared and recorded):
 - B1: 2D, N = 1024, p = 100 (prepared, then 0.05 strain of shear);
@@ -74,13 +75,14 @@ def tile(st: dict, k: int) -> dict:
     return dict(positions=pos, radii=np.tile(a, k**D), box_length=k * L, offset=(k * off) % (k * L))
 
 
-def state(dim: int, n: int, p: float, seed: int = 1, start: str = "compression") -> dict:
+def state(dim: int, n: int, p: float, seed: int = 1, start: str = "compression", equilibration: float | None = None) -> dict:
     tag = "" if start == "compression" else f"_{start}"
     path = STATES / f"{dim}d_n{n}_p{p:g}_seed{seed}{tag}.txt"
     if not path.exists():
         t0 = time.perf_counter()
         sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=p, seed=seed, max_compression_rate=1.0,
-                                        equilibration_strain=EQUILIBRATION[dim], start=start)
+                                        equilibration_strain=EQUILIBRATION[dim] if equilibration is None else equilibration,
+                                        start=start)
         write_state(path, sim)
         print(f"  prepared and recorded {path.name} in {time.perf_counter() - t0:.0f} s")
     return read_state(path)
@@ -165,14 +167,23 @@ def policies(name: str, spec: dict) -> None:
               f"solve pairs {w['solves'] / coll:.1f}")
 
 
-def scaling(ns: list[int], p: float, prepare_max: int) -> None:
-    print(f"cost per unit strain against N (2D, p={p:g}, default policy; N > {prepare_max}: the "
-          f"N = {prepare_max} state tiled)")
+def scaling(ns: list[int], p: float, prepare_max: int, start: str) -> None:
+    """With ``start = "near_jamming"`` every N up to prepare_max is prepared that way and
+    equilibrated by 0.05 × 1024 / N strain (the same number of collisions per particle as
+    the N = 1024 state's 0.05), so that large N become affordable to prepare."""
+    print(f"cost per unit strain against N (2D, p={p:g}, default policy, start {start}; N > {prepare_max}: "
+          f"the N = {prepare_max} state tiled)")
     print(f"  {'N':>6} {'strain':>8} {'collisions':>10} {'time [s]':>9} {'s per strain':>12} "
           f"{'collisions/strain':>17}")
     cost = []
+
+    def prepared(n: int) -> dict:
+        if start == "compression":
+            return state(2, n, p)
+        return state(2, n, p, start=start, equilibration=0.05 * 1024 / n)
+
     for n in ns:
-        st = state(2, n, p) if n <= prepare_max else tile(state(2, prepare_max, p), round(math.sqrt(n / prepare_max)))
+        st = prepared(n) if n <= prepare_max else tile(prepared(prepare_max), round(math.sqrt(n / prepare_max)))
         strain = 600 / (42.0 * n)
         wall, coll, _ = shear(st, p, strain, "pcg")
         cost.append(wall / strain)
@@ -191,6 +202,8 @@ def main() -> None:
     ap.add_argument("--scaling", default="256,512,1024,4096,16384")
     ap.add_argument("--prepare-max", type=int, default=1024,
                     help="largest N prepared from random; larger ones tile this state")
+    ap.add_argument("--start", default="compression", choices=["compression", "near_jamming"],
+                    help="how the scaling's states are prepared")
     ap.add_argument("--skip-scaling", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -210,7 +223,7 @@ def main() -> None:
             if args.policies:
                 policies(name, spec)
     if not args.skip_scaling:
-        scaling([int(v) for v in args.scaling.split(",")], 100.0, args.prepare_max)
+        scaling([int(v) for v in args.scaling.split(",")], 100.0, args.prepare_max, args.start)
 
 
 if __name__ == "__main__":
