@@ -61,6 +61,17 @@ class Accuracy(TypedDict, total=False):
     solver: Solver
 
 
+def _reporter(progress: object) -> Callable[[PrepareProgress], None] | None:
+    """What ``progress=`` of a preparation calls after each chunk, if anything."""
+    if progress is True:
+        return print_progress
+    if progress is False or progress is None:
+        return None
+    if not callable(progress):
+        raise InputError(f"invalid progress = {progress!r}: allowed is a bool or a callable")
+    return cast(Callable[[PrepareProgress], None], progress)
+
+
 def _float_array(value: object, field: str, ndim: int) -> npt.NDArray[np.float64]:
     arr = np.asarray(value)
     if arr.dtype.kind not in "fiu":
@@ -171,6 +182,7 @@ class Simulation:
         left while equilibrating); a callable instead gets a :class:`PrepareProgress` after
         every chunk of 0.01 strain. Ctrl-C stops the preparation within a step (or 1000
         FIRE iterations of the start) and raises ``KeyboardInterrupt``."""
+        _reporter(progress)  # a bad progress fails before the work, not after
         sim, prep = cls._start(dim=dim, n=n, pressure=pressure, phi=phi, sizes=sizes, size_ratio=size_ratio,
                                seed=seed, max_compression_rate=max_compression_rate,
                                equilibration_strain=equilibration_strain, start=start, accuracy=accuracy,
@@ -225,9 +237,7 @@ class Simulation:
                 on_chunk: Callable[[_asm_rs._Preparation], None] | None = None) -> None:
         """Advances the preparation ``prep`` chunk by chunk to its end, reporting to
         ``progress`` and calling ``on_chunk`` (a checkpoint) after each."""
-        report = print_progress if progress is True else (progress or None)
-        if report is not None and not callable(report):
-            raise InputError(f"invalid progress = {progress!r}: allowed is a bool or a callable")
+        report = _reporter(progress)
         t0 = time.monotonic()
         t_eq = (math.nan, 0.0)  # (wall time, strain) at which the equilibration began
         while prep.stage != "done":
@@ -260,6 +270,7 @@ class Simulation:
         stops it within a step. Returns ``self``."""
         if self.ensemble != "pressure":
             raise InputError(f"invalid ensemble = {self.ensemble!r}: allowed is a constant-pressure state")
+        _reporter(progress)
         prep = self._start_from(pressure=pressure, max_compression_rate=max_compression_rate,
                                 equilibration_strain=equilibration_strain)
         observe = self._sim.observe()

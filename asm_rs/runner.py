@@ -42,8 +42,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ._asm_rs import _Preparation, __version__
-from ._progress import mmss, progress_line
 from ._events import event_table
+from ._progress import mmss, progress_line
 from ._simulation import Simulation
 from .errors import AsmError, InputError
 from .scene import Scene
