@@ -482,7 +482,7 @@ def _prepare(scene: Scene, out: Path, status: Any, progress: bool, resume: bool)
     return sim.set_observe()
 
 
-def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: Any) -> None:
+def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: Any, progress: bool = False) -> None:
     """Shears until ``prepare.equilibration_collisions`` collisions (``done`` of them before a
     resume), then restarts the log. It stops at every ``run.chunk`` like a run, canonicalised,
     and with ``run.checkpoint_seconds`` saves ``equilibration.npz`` there, so that a killed
@@ -502,8 +502,12 @@ def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: An
         status(state="equilibrating", strain=0.0, collisions=done)
         return done
 
+    t0, d0 = time.monotonic(), done
     try:
-        while sim.stats()["collisions"] - c0 < n:
+        while (done := sim.stats()["collisions"] - c0) < n:
+            if progress:
+                rate = (done - d0) / (time.monotonic() - t0) if done > d0 else math.nan
+                progress_line(done / n, f"equilibrating: {done}/{n} collisions, {mmss((n - done) / rate)} left", False)
             sim.run(scene.run.chunk)
             sim.take_events()
             sim.canonicalize()
@@ -646,7 +650,7 @@ def run_scene(
                 status(**{**st, "equilibration_resumes": [*st.get("equilibration_resumes", []), done]})
             else:
                 sim, done = _prepare(scene, out, status, progress, resume), 0
-            _equilibrate(sim, scene, out, done, status)
+            _equilibrate(sim, scene, out, done, status, progress)
         except KeyboardInterrupt:
             st = json.loads((out / "status.json").read_text())
             st.pop("wall_seconds", None)
