@@ -71,7 +71,8 @@ def _min_image(d: np.ndarray, L: float, offset: float) -> np.ndarray:
     return d
 
 
-def collision_snapshot(forces: pl.DataFrame, velocities: pl.DataFrame, path: str | Path, *, event: int | None = None) -> int:
+def collision_snapshot(forces: pl.DataFrame, velocities: pl.DataFrame, path: str | Path, *, event: int | None = None,
+                       caption: str = "") -> int:
     """Fig. 1: the 2D state at one collision. Left, the contact network just before it, line
     widths ∝ f, the new contact in blue. Right, the response Δf = −N_a⁻¹ e_α v_coll (red
     where forces grow, black where they drop, widths ∝ |Δf|) and the velocity jump ΔV =
@@ -125,8 +126,8 @@ def collision_snapshot(forces: pl.DataFrame, velocities: pl.DataFrame, path: str
     ax.quiver(R[:, 0], R[:, 1], dv[:, 0], dv[:, 1], color="tab:green", angles="xy", scale_units="xy",
               scale=ref / (0.04 * L) if ref > 0 else 1.0, width=0.002)
     ax.set_title("Δf (red > 0, black < 0, width ∝ |Δf|) and ΔV (arrows)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    _caption(fig, caption)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
     return event
 
@@ -170,7 +171,7 @@ def loglog(table: pl.DataFrame, panels: Sequence[tuple[str, str, str] | tuple[st
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     _caption(fig, caption)
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -192,5 +193,5 @@ def curves(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
     _caption(fig, caption)
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)

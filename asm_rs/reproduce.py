@@ -341,4 +341,5 @@ def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Tabl
         rf = scan(out, "response_forces").collect()
         rv = scan(out, "response_velocities").collect()
         p_mid = sorted(rf["p"].unique().to_list())[len(rf["p"].unique()) // 2]
-        figures.collision_snapshot(rf.filter(pl.col("p") == p_mid), rv.filter(pl.col("p") == p_mid), fdir / "fig1.png")
+        figures.collision_snapshot(rf.filter(pl.col("p") == p_mid), rv.filter(pl.col("p") == p_mid), fdir / "fig1.png",
+                                   caption=f"p = {p_mid:g}; {caption}")
