@@ -422,6 +422,14 @@ def _savez(path: Path, arrays: dict[str, Any]) -> None:
         np.savez(fh, **arrays)
 
 
+def _save_state(path: Path, sim: Simulation, meta: dict[str, Any]) -> None:
+    """Saves ``sim`` (and ``meta``) atomically as a checkpoint that :func:`_load_checkpoint` reads."""
+    state = sim.save_state()
+    meta = {"stats": state.pop("stats"), "vc_origins": [], **meta}
+    arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
+    _write_atomic(path, lambda p: _savez(p, arrays))
+
+
 def _load_checkpoint(out: Path, name: str = "checkpoint.npz") -> tuple[Simulation, dict[str, Any]]:
     with np.load(out / name, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
@@ -458,10 +466,7 @@ def _prepare(scene: Scene, out: Path, status: Any, progress: bool, resume: bool)
     saves = 0
 
     def save(prep: _Preparation) -> None:
-        state = sim.save_state()
-        meta = {"stats": state.pop("stats"), "preparation": prep.to_dict(), "vc_origins": []}
-        arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
-        _write_atomic(path, lambda p: _savez(p, arrays))
+        _save_state(path, sim, {"preparation": prep.to_dict()})
         status(state="preparing", stage=prep.stage, strain=sim.strain, pressure=sim.pressure,
                packing_fraction=sim.packing_fraction)
 
@@ -495,10 +500,7 @@ def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: An
 
     def save() -> int:
         done = sim.stats()["collisions"] - c0
-        state = sim.save_state()
-        meta = {"stats": state.pop("stats"), "equilibrated": done, "vc_origins": []}
-        arrays = {k: np.asarray(v) for k, v in state.items()} | {"meta": np.asarray(json.dumps(meta))}
-        _write_atomic(out / "equilibration.npz", lambda p: _savez(p, arrays))
+        _save_state(out / "equilibration.npz", sim, {"equilibrated": done})
         status(state="equilibrating", strain=0.0, collisions=done)
         return done
 
@@ -509,7 +511,7 @@ def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: An
                 rate = (done - d0) / (time.monotonic() - t0) if done > d0 else math.nan
                 progress_line(done / n, f"equilibrating: {done}/{n} collisions, {mmss((n - done) / rate)} left", False)
             sim.run(scene.run.chunk)
-            sim.take_events()
+            sim._sim.event_columns(take=True)  # discarded: no table built
             sim.canonicalize()
             if wall is not None and time.monotonic() - last >= wall:
                 done = save()
@@ -517,7 +519,7 @@ def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: An
                 if hook.startswith("KILL:eq") and done >= int(hook[7:]):
                     os.kill(os.getpid(), signal.SIGKILL)
     except KeyboardInterrupt:
-        sim.take_events()
+        sim._sim.event_columns(take=True)
         save()
         raise
     sim.reset_log()

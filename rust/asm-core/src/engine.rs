@@ -930,11 +930,6 @@ where
         self.interrupt = interrupt;
     }
 
-    /// The interrupt installed, if any.
-    pub fn interrupt(&self) -> Option<&Interrupt> {
-        self.interrupt.as_ref()
-    }
-
     /// `Err(Interrupted)` if the interrupt asks to stop.
     pub(crate) fn poll(&self) -> Result<()> {
         match &self.interrupt {
