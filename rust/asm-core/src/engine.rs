@@ -212,6 +212,10 @@ const PROX_SHIFT: f64 = 1e-12;
 /// 1e-6 whenever λ_min > 1e-6; a nearly singular one (λ_min down to 2e-8 was seen at N = 64,
 /// p = 1e4) can be flagged too, and its response is then not fixed by N_a to 1e-6 either.
 pub const SINGULAR_RESPONSE: f64 = 1e-6;
+/// The residual of a stage's forces inside a step, relative to the force scale, as a fraction
+/// of `trajectory_tol`: the stage velocities err by about this fraction of the tolerance
+/// (amplified by at most $1/\sqrt{\lambda_{min}(N)}$), which the error estimate sees as noise.
+const STAGE_RESIDUAL: f64 = 1e-4;
 /// A step whose collisions are predicted linearly (no step before it to extrapolate along:
 /// the first after an event) is aimed at this fraction of the earliest predicted time.
 /// Approaching pairs mostly accelerate, so the full time overshoots and the trial is
@@ -751,7 +755,7 @@ where
         let (net, mask) = (self.net.clone(), self.mask.clone());
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa).ok_or_else(|| self.unsolvable())?;
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa, self.acc.solver_tol).ok_or_else(|| self.unsolvable())?;
         self.lin.clear();
         self.self_stress = None;
         self.ngeo = geo;

@@ -535,6 +535,27 @@ impl NMatrix {
 /// [`PCG_MAX_ITER`] iterations.
 #[allow(clippy::too_many_arguments)]
 fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol, counts: &mut SolveCounts) -> Vec<Option<usize>> {
+    pcg_on(a, p, stamp, map, border, bs, x0s, tol, None, counts)
+}
+
+/// A linear constraint $r^\top x = s$ on the solution of [`pcg_on`], and on return the
+/// multiplier θ that it carries: $(N + \rho I) x = b - \theta r$.
+struct Constraint<'a> {
+    r: &'a [f64],
+    s: f64,
+    theta: f64,
+}
+
+/// [`pcg`], or with a constraint `con` (one right-hand side) the projected PCG of Gould,
+/// Hribar and Nocedal (2001) for $\min \tfrac12 x^\top (N + \rho I) x - b^\top x$ on
+/// $r^\top x = s$, with the constraint preconditioner: the start $x_0 + P^{-1} r\,(s - r^\top
+/// x_0)/(r^\top P^{-1} r)$ is feasible, every preconditioned residual is projected to
+/// $z = P^{-1}g - P^{-1}r\,(r^\top P^{-1} g)/(r^\top P^{-1} r)$ so that the iterates stay on the
+/// constraint, and the stopping residual is $|g - \theta r|$ at the least-squares θ. It costs
+/// one preconditioner pass more than PCG alone (for $P^{-1} r$), and no solve of
+/// $(N + \rho I)^{-1} r$.
+#[allow(clippy::too_many_arguments)]
+fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol, mut con: Option<&mut Constraint>, counts: &mut SolveCounts) -> Vec<Option<usize>> {
     let m = a.dim();
     let k = bs.len();
     let Some(pmask) = p.factor_mask.as_ref() else {
@@ -548,7 +569,20 @@ fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<
     let mut r: Vec<Vec<f64>> = bs.iter().map(|b| b.to_vec()).collect();
     let mut z = vec![vec![0.0; m]; k];
     let mut q = vec![0.0; m];
-    for i in 0..k {
+    // the constraint's vector and |r|² (empty without one)
+    let (rc, rr) = match con.as_deref() {
+        Some(cn) if k == 1 => (cn.r, dot(cn.r, cn.r)),
+        Some(_) => return vec![None; k],
+        None => (&[][..], 0.0),
+    };
+    if con.is_some() && !(rr > 0.0 && rr.is_finite()) {
+        return vec![None];
+    }
+    let norm = |g: &[f64]| dot(g, g).sqrt();
+    if con.is_some() {
+        stop[0] = (tol.rel * dot(&bs[0], &bs[0]).sqrt()).max(tol.abs);
+    }
+    for i in (0..k).filter(|_| con.is_none()) {
         let bn = dot(&bs[i], &bs[i]).sqrt();
         if bn == 0.0 {
             out[i] = Some(Some(0));
@@ -624,7 +658,57 @@ fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<
             }
         }
     };
-    precond(&cols, &r, &mut z, counts);
+    // the residual g moved to g − t r (its least-squares part along r, t = rᵀg/|r|², added to
+    // θ): the residual tends to θ r, not to zero, and without this the projection of P⁻¹g
+    // below would cancel its large part along P⁻¹r and lose the iteration to round-off
+    let mut theta = 0.0;
+    let shift = |g: &mut [f64], theta: &mut f64| {
+        if rc.is_empty() {
+            return;
+        }
+        let t = dot(rc, g) / rr;
+        act.iter().for_each(|&c| g[c] -= t * rc[c]);
+        *theta += t;
+    };
+    // the constraint: P⁻¹r, and a feasible start (the guess moved along P⁻¹r onto rᵀx = s)
+    let mut pr = vec![0.0; m];
+    let mut rpr = 0.0;
+    if let Some(cn) = con.as_deref() {
+        let rv = cn.r.to_vec();
+        precond(&[0], std::slice::from_ref(&rv), std::slice::from_mut(&mut pr), counts);
+        rpr = dot(cn.r, &pr);
+        if !(rpr > 0.0 && rpr.is_finite()) {
+            return vec![None];
+        }
+        if let Some(x0) = x0s[0] {
+            act.iter().for_each(|&c| x[0][c] = x0[c]);
+        }
+        let t = (cn.s - dot(cn.r, &x[0])) / rpr;
+        act.iter().for_each(|&c| x[0][c] += t * pr[c]);
+        a.mul(&x[0], &mut q);
+        for &c in &act {
+            r[0][c] -= q[c] + a.shift * x[0][c];
+        }
+        shift(&mut r[0], &mut theta);
+        if norm(&r[0]) <= stop[0] {
+            cols.clear();
+            out[0] = Some(Some(0));
+        }
+    }
+    // z ← z − P⁻¹r (rᵀz)/(rᵀP⁻¹r): the preconditioned residual along the constraint
+    let project = |cols: &[usize], z: &mut [Vec<f64>]| {
+        if rc.is_empty() {
+            return;
+        }
+        for &i in cols {
+            let t = dot(rc, &z[i]) / rpr;
+            act.iter().for_each(|&c| z[i][c] -= t * pr[c]);
+        }
+    };
+    if !cols.is_empty() {
+        precond(&cols, &r, &mut z, counts);
+        project(&cols, &mut z);
+    }
     let mut d = z.clone();
     let mut rz: Vec<f64> = (0..k).map(|i| dot(&r[i], &z[i])).collect();
     for it in 1..=PCG_MAX_ITER {
@@ -645,7 +729,8 @@ fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<
                 x[c] += alpha * d[c];
                 r[c] -= alpha * q[c];
             }
-            if dot(r, r).sqrt() <= stop[i] {
+            shift(r, &mut theta);
+            if norm(r) <= stop[i] {
                 bs[i].copy_from_slice(x);
                 out[i] = Some(Some(it));
             }
@@ -655,6 +740,7 @@ fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<
             break;
         }
         precond(&cols, &r, &mut z, counts);
+        project(&cols, &mut z);
         for &i in &cols {
             let (d, z) = (&mut d[i], &z[i]);
             let rz_new = dot(&r[i], z);
@@ -663,6 +749,13 @@ fn pcg(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<
             for &c in &act {
                 d[c] = z[c] + beta * d[c];
             }
+        }
+    }
+    if let (Some(cn), Some(Some(it))) = (con.as_deref_mut(), out[0]) {
+        // b − (N + ρI)x = θ r at the least-squares θ
+        cn.theta = theta + dot(cn.r, &r[0]) / rr;
+        if it == 0 {
+            bs[0].copy_from_slice(&x[0]);
         }
     }
     out.into_iter().map(|o| o.flatten()).collect()
@@ -1026,6 +1119,51 @@ impl Factors {
         w
     }
 
+    /// The solution of $(N + \rho I) x = b - \theta r$ with $r^\top x = s$ for matrix `j` (`b`
+    /// and `r` zero on masked contacts): replaces `b` by x and gives θ. `Pcg` iterates on the
+    /// constraint itself (see [`pcg_on`]), with the restart rule of [`Factors::solve`] and
+    /// without a solve for $(N + \rho I)^{-1} r$; a direct factor solves for both columns,
+    /// $x = u - \theta w$ with $\theta = (r^\top u - s)/(r^\top w)$.
+    pub fn solve_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, tol: Tol) -> f64 {
+        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
+            let before = self.counts;
+            if let Some((it, theta)) = self.pcg_latest_constrained(j, b, r, s, tol) {
+                // the pass for P⁻¹r is this solve's, not the border's set-up
+                let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
+                let cost = (it + 1) as f64 * iteration;
+                self.since_flops += self.setup_flops(before, iteration) - iteration;
+                self.since_flops += cost;
+                self.since_solves += 1;
+                if cost * self.since_solves as f64 > self.since_flops {
+                    self.refresh(j);
+                }
+                return theta;
+            }
+            if self.refresh(j) {
+                if let Some((_, theta)) = self.pcg_latest_constrained(j, b, r, s, tol) {
+                    return theta;
+                }
+            }
+        }
+        let w = self.solve_with_r(j, b, r, tol);
+        let dot = |u: &[f64]| -> f64 { u.iter().zip(r).map(|(u, r)| u * r).sum() };
+        let theta = (dot(b) - s) / dot(&w);
+        b.iter_mut().zip(&w).for_each(|(x, w)| *x -= theta * w);
+        theta
+    }
+
+    /// [`pcg_on`] with the constraint on matrix `j` and the latest factor: the iterations
+    /// (the preconditioner's pass for $P^{-1} r$ not counted) and θ, or `None` (and `b`
+    /// unchanged).
+    fn pcg_latest_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, tol: Tol) -> Option<(usize, f64)> {
+        let k = self.latest()?;
+        let (a, p) = (&self.entries[j].m, &self.entries[k].m);
+        let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
+        let mut con = Constraint { r, s, theta: 0.0 };
+        let it = pcg_on(a, p, self.entries[k].stamp, &map, &mut self.border, &mut [b], &[None], tol, Some(&mut con), &mut self.counts)[0]?;
+        Some((it, con.theta))
+    }
+
     /// $(N + \rho I)^{-1} r$ for matrix `j`, computed once per assembly.
     /// An iterative policy starts from the last one of this pattern (at nearby positions).
     pub fn solve_r(&mut self, j: usize, r: &[f64], tol: Tol) -> Vec<f64> {
@@ -1172,6 +1310,40 @@ mod tests {
             let res = ax.iter().zip(x).zip(b).map(|((ax, x), b)| (ax + 1e-12 * x - b).abs()).fold(0.0, f64::max);
             assert!(res < 1e-10, "residual {res}");
         }
+    }
+
+    #[test]
+    fn projected_pcg_solves_the_constrained_system() {
+        // a stale factor (other normals) preconditions the constrained solve; its solution
+        // against the direct one of the same system: x = u − θ w, θ = (rᵀu − s)/(rᵀw)
+        let pairs: Vec<(u32, u32)> = (0..31u32).flat_map(|i| [(i, (i + 1) % 31), (i, (i + 5) % 31)]).filter(|&(i, k)| k == (i + 1) % 31 || i % 2 == 0).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+        let m = pairs.len();
+        let normals_at = |phase: f64| -> Vec<f64> { (0..m).flat_map(|c| { let t = 0.7 * c as f64 + phase * (c as f64).sin(); [t.cos(), t.sin()] }).collect() };
+        let all = vec![true; m];
+        let mut p = NMatrix::new(&pairs, 31);
+        p.factor(&normals_at(0.0), 2, &all, 1e-12);
+        let mut a = NMatrix::new(&pairs, 31);
+        a.factor(&normals_at(0.05), 2, &all, 1e-12);
+        let map: Vec<usize> = (0..m).collect();
+        let b: Vec<f64> = (0..m).map(|c| (c as f64).sin() + 0.5).collect();
+        let r: Vec<f64> = (0..m).map(|c| 1.0 + 0.1 * (c as f64 * 0.3).cos()).collect();
+        let s = 3.0;
+        let (mut u, mut w) = (b.clone(), r.clone());
+        a.solve_in_place(&mut u);
+        a.solve_in_place(&mut w);
+        let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(x, y)| x * y).sum::<f64>();
+        let theta = (dot(&r, &u) - s) / dot(&r, &w);
+        let direct: Vec<f64> = u.iter().zip(&w).map(|(u, w)| u - theta * w).collect();
+        let (mut border, mut counts) = (None, SolveCounts::default());
+        let mut x = b.clone();
+        let mut con = Constraint { r: &r, s, theta: f64::NAN };
+        let it = pcg_on(&a, &p, 1, &map, &mut border, &mut [&mut x], &[None], Tol::REL, Some(&mut con), &mut counts)[0].unwrap();
+        assert!(it > 1, "iterations {it}");
+        assert!((dot(&r, &x) - s).abs() < 1e-12 * s, "constraint {} vs {s}", dot(&r, &x));
+        assert!((con.theta - theta).abs() < 1e-10 * theta.abs(), "θ {} vs {theta}", con.theta);
+        let err = x.iter().zip(&direct).map(|(x, d)| (x - d).abs()).fold(0.0, f64::max);
+        let scale = direct.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+        assert!(err < 1e-10 * scale, "error {err} of {scale}");
     }
 
     #[test]

@@ -19,7 +19,10 @@ where
     /// pressure κ is the one that makes $p = p^*$ on this set (docs/observables.md §1), capped at
     /// −`max_compression_rate`. Computed in residual form, $z = c + \delta$, so that round-off
     /// scales with the residual at the centre and not with $1/\rho$ (a singular $N$).
-    pub(super) fn prox_step(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, c: &[f64], kc: f64) -> (Vec<f64>, f64) {
+    /// `tol` is the residual the step aims at, relative to the force scale: at `solver_tol` the
+    /// solves go to [`Tol::REL`] of their right-hand side; above it (a stage inside a step,
+    /// see `stage_tol`) they stop once the residual is below half of it.
+    pub(super) fn prox_step(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, c: &[f64], kc: f64, tol: f64) -> (Vec<f64>, f64) {
         let m = geo.r.len();
         let pressure = match self.ensemble {
             Ensemble::Volume => None,
@@ -35,22 +38,42 @@ where
         let mut u: Vec<f64> = (0..m)
             .map(|x| if mask[x] { -geo.gamma[x] - kc * geo.r[x] - nc[x] } else { 0.0 })
             .collect();
+        let tol = if tol > self.acc.solver_tol {
+            let scale = (0..m).filter(|&x| mask[x]).map(|x| geo.gamma[x].abs() + (kc * geo.r[x]).abs()).fold(0.0, f64::max);
+            Tol { rel: 0.0, abs: 0.5 * tol * scale }
+        } else {
+            Tol::REL
+        };
         let Some((target, kmax)) = pressure else {
-            self.lin.solve(j, &mut u, Tol::REL);
+            self.lin.solve(j, &mut u, tol);
             let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] } else { 0.0 }).collect();
             return (z, 0.0);
         };
-        // u and w = (N + ρI)⁻¹ r share the passes over the factor
+        // δ = z − c solves (N + ρI)δ = u − Δκ r with rᵀ(c + δ) = p* D Ω, Δκ = κ − κ_c; while κ is
+        // capped, first at the cap (the pressure there below p* keeps it capped: rᵀz falls as
+        // κ grows)
         let rm: Vec<f64> = (0..m).map(|x| if mask[x] { geo.r[x] } else { 0.0 }).collect();
-        let w = self.lin.solve_with_r(j, &mut u, &rm, Tol::REL);
         let dot = |a: &[f64]| -> f64 { (0..m).filter(|&x| mask[x]).map(|x| geo.r[x] * a[x]).sum() };
-        let mut dk = (dot(&cm) + dot(&u) - target * D as f64 * volume) / dot(&w);
+        let goal = target * D as f64 * volume - dot(&cm);
+        let at_cap = |lin: &mut crate::solver::Factors, u: &[f64], dk: f64| -> Vec<f64> {
+            let mut v: Vec<f64> = (0..m).map(|x| u[x] - dk * rm[x]).collect();
+            lin.solve(j, &mut v, tol);
+            v
+        };
+        if kc <= -kmax {
+            let v = at_cap(&mut self.lin, &u, -kmax - kc);
+            if dot(&v) <= goal {
+                return ((0..m).map(|x| if mask[x] { cm[x] + v[x] } else { 0.0 }).collect(), -kmax);
+            }
+        }
+        let mut v = u.clone();
+        let dk = self.lin.solve_constrained(j, &mut v, &rm, goal, tol);
         let mut kappa = kc + dk;
         if !kappa.is_finite() || kappa < -kmax {
             kappa = -kmax;
-            dk = kappa - kc;
+            v = at_cap(&mut self.lin, &u, kappa - kc);
         }
-        let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] - dk * w[x] } else { 0.0 }).collect();
+        let z = (0..m).map(|x| if mask[x] { cm[x] + v[x] } else { 0.0 }).collect();
         (z, kappa)
     }
 
@@ -58,7 +81,7 @@ where
     /// true contact-velocity residual $|N z + \gamma + \kappa r|$ is at round-off relative to
     /// the terms of that sum. (For an exact proximal step from `c` it is $\rho |c - z|$; the true
     /// residual also counts the error of an iterative solve.)
-    pub(super) fn prox_converged(&self, j: usize, geo: &Geometry, mask: &[bool], z: &[f64], kappa: f64) -> bool {
+    pub(super) fn prox_converged(&self, j: usize, geo: &Geometry, mask: &[bool], z: &[f64], kappa: f64, tol: f64) -> bool {
         let mut nz = vec![0.0; z.len()];
         self.lin.mul(j, z, &mut nz);
         let (mut res, mut scale) = (0.0f64, 0.0f64);
@@ -67,7 +90,7 @@ where
             // at least the round-off of γ itself: a contact at its opening has γ = 0, z = 0
             scale = scale.max(geo.gamma[x].abs() + (kappa * geo.r[x]).abs() + 4.0 * z[x].abs()).max(f64::EPSILON * geo.r[x]);
         }
-        res <= self.acc.solver_tol * scale
+        res <= tol * scale
     }
 
     /// Exact forces and κ on a fixed active set, $N f = -(\gamma + \kappa r)$: proximal steps from
@@ -76,12 +99,12 @@ where
     /// pressure gets κ and its force from the pressure. `None` when the steps do
     /// not converge: the set has no solution (the strain rate loads a state of self-stress),
     /// so a contact must open.
-    pub(super) fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64) -> Option<(Vec<f64>, f64)> {
+    pub(super) fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64, tol: f64) -> Option<(Vec<f64>, f64)> {
         let (mut c, mut kc) = (start.to_vec(), k0);
         for _ in 0..MAX_PROX {
-            let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc);
+            let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc, tol);
             self.stats.prox_steps += 1;
-            if self.prox_converged(j, geo, mask, &z, k) {
+            if self.prox_converged(j, geo, mask, &z, k, tol) {
                 let mut z = z;
                 self.pin_self_stress(j, geo, mask, &mut z);
                 return Some((z, k));
@@ -146,7 +169,7 @@ where
         for _ in 0..MAX_PROX {
             let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc)?;
             let j = self.factor(cand, active, geo, self.epoch);
-            if self.prox_converged(j, geo, active, f, kappa) {
+            if self.prox_converged(j, geo, active, f, kappa, self.acc.solver_tol) {
                 self.pin_self_stress(j, geo, active, f);
                 return Ok(kappa);
             }
@@ -181,7 +204,7 @@ where
                     });
                 }
                 let j = self.factor(cand, active, geo, epoch);
-                let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc);
+                let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc, self.acc.solver_tol);
                 self.stats.prox_steps += 1;
                 if (0..m).all(|x| !active[x] || z[x] > 0.0) {
                     break (z, kappa);

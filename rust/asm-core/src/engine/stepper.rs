@@ -34,7 +34,7 @@ where
             self.epoch += 1;
             let geo = self.geometry(&pos, bx, &net);
             let m = self.factor(&net, &mask, &geo, self.epoch);
-            let Some((f, k)) = self.forces_on(m, &geo, &mask, l.powi(D as i32), &f_prev, kap[j]) else {
+            let Some((f, k)) = self.forces_on(m, &geo, &mask, l.powi(D as i32), &f_prev, kap[j], self.stage_tol()) else {
                 return Attempt::Unsolvable;
             };
             let v = self.vna_of(&net, &geo.normals, &f);
@@ -60,7 +60,7 @@ where
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &net);
         let m = self.factor(&net, &mask, &geo1, self.epoch);
-        let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &f_prev, kap[kap.len() - 1]) else {
+        let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &f_prev, kap[kap.len() - 1], self.acc.solver_tol) else {
             return Attempt::Unsolvable;
         };
         vna.push(self.vna_of(&net, &geo1.normals, &f1));
@@ -77,6 +77,14 @@ where
         }
         let vna1 = vna.pop().unwrap();
         Attempt::Done(Trial { pos: pos1, bx: bx1, geo: geo1, forces: f1, kappa: k1, vna: vna1, du, next_dt })
+    }
+
+    /// The residual to which the forces of a stage inside a step are solved, relative to the
+    /// force scale: [`STAGE_RESIDUAL`] of `trajectory_tol` (never below `solver_tol`). Those
+    /// forces only set the step's velocities, whose error the estimate holds to
+    /// `trajectory_tol`; the forces at the step's end, which the state keeps, go to `solver_tol`.
+    pub(super) fn stage_tol(&self) -> f64 {
+        (STAGE_RESIDUAL * self.acc.trajectory_tol).max(self.acc.solver_tol)
     }
 
     /// The embedded error estimate of a step of length `dt` (the difference between its
