@@ -38,12 +38,10 @@ where
         let mut u: Vec<f64> = (0..m)
             .map(|x| if mask[x] { -geo.gamma[x] - kc * geo.r[x] - nc[x] } else { 0.0 })
             .collect();
-        let tol = if tol > self.acc.solver_tol {
-            let scale = (0..m).filter(|&x| mask[x]).map(|x| geo.gamma[x].abs() + (kc * geo.r[x]).abs()).fold(0.0, f64::max);
-            Tol { rel: 0.0, abs: 0.5 * tol * scale }
-        } else {
-            Tol::REL
-        };
+        // the solves need the residual at half `tol` of the force scale and no lower: a centre
+        // already close (a settled state, a later stage) costs few iterations
+        let scale = (0..m).filter(|&x| mask[x]).map(|x| geo.gamma[x].abs() + (kc * geo.r[x]).abs()).fold(0.0, f64::max);
+        let tol = Tol { rel: if tol > self.acc.solver_tol { 0.0 } else { crate::solver::PCG_TOL }, abs: 0.5 * tol * scale };
         let Some((target, kmax)) = pressure else {
             self.lin.solve(j, &mut u, tol);
             let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] } else { 0.0 }).collect();
