@@ -755,7 +755,7 @@ where
         let (net, mask) = (self.net.clone(), self.mask.clone());
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa, self.acc.solver_tol).ok_or_else(|| self.unsolvable())?;
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa, self.acc.solver_tol, None).ok_or_else(|| self.unsolvable())?;
         self.lin.clear();
         self.self_stress = None;
         self.ngeo = geo;

@@ -911,7 +911,7 @@ impl Factors {
     }
 
     /// [`Factors::solve`], iterating from the guess `x0` when the policy iterates.
-    fn solve_from(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) {
+    pub fn solve_from(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) {
         if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
             let before = self.counts;
             if let Some(it) = self.pcg_latest(j, b, x0, tol) {
@@ -1121,13 +1121,13 @@ impl Factors {
 
     /// The solution of $(N + \rho I) x = b - \theta r$ with $r^\top x = s$ for matrix `j` (`b`
     /// and `r` zero on masked contacts): replaces `b` by x and gives θ. `Pcg` iterates on the
-    /// constraint itself (see [`pcg_on`]), with the restart rule of [`Factors::solve`] and
-    /// without a solve for $(N + \rho I)^{-1} r$; a direct factor solves for both columns,
+    /// constraint itself (see [`pcg_on`]) from the guess `x0`, with the restart rule of
+    /// [`Factors::solve`] and without a solve for $(N + \rho I)^{-1} r$; a direct factor solves for both columns,
     /// $x = u - \theta w$ with $\theta = (r^\top u - s)/(r^\top w)$.
-    pub fn solve_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, tol: Tol) -> f64 {
+    pub fn solve_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, x0: Option<&[f64]>, tol: Tol) -> f64 {
         if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
             let before = self.counts;
-            if let Some((it, theta)) = self.pcg_latest_constrained(j, b, r, s, tol) {
+            if let Some((it, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
                 // the pass for P⁻¹r is this solve's, not the border's set-up
                 let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
                 let cost = (it + 1) as f64 * iteration;
@@ -1140,7 +1140,7 @@ impl Factors {
                 return theta;
             }
             if self.refresh(j) {
-                if let Some((_, theta)) = self.pcg_latest_constrained(j, b, r, s, tol) {
+                if let Some((_, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
                     return theta;
                 }
             }
@@ -1155,12 +1155,12 @@ impl Factors {
     /// [`pcg_on`] with the constraint on matrix `j` and the latest factor: the iterations
     /// (the preconditioner's pass for $P^{-1} r$ not counted) and θ, or `None` (and `b`
     /// unchanged).
-    fn pcg_latest_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, tol: Tol) -> Option<(usize, f64)> {
+    fn pcg_latest_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, x0: Option<&[f64]>, tol: Tol) -> Option<(usize, f64)> {
         let k = self.latest()?;
         let (a, p) = (&self.entries[j].m, &self.entries[k].m);
         let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
         let mut con = Constraint { r, s, theta: 0.0 };
-        let it = pcg_on(a, p, self.entries[k].stamp, &map, &mut self.border, &mut [b], &[None], tol, Some(&mut con), &mut self.counts)[0]?;
+        let it = pcg_on(a, p, self.entries[k].stamp, &map, &mut self.border, &mut [b], &[x0], tol, Some(&mut con), &mut self.counts)[0]?;
         Some((it, con.theta))
     }
 

@@ -67,7 +67,7 @@ where
         self.epoch += 1;
         let geo = self.geometry(&self.pos, self.bx, &net);
         let j = self.factor(&net, &mask, &geo, self.epoch);
-        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa, self.acc.solver_tol).ok_or_else(|| self.unsolvable())?;
+        let (f, kappa) = self.forces_on(j, &geo, &mask, self.volume(), &self.fnet.clone(), self.kappa, self.acc.solver_tol, None).ok_or_else(|| self.unsolvable())?;
         self.ngeo = geo;
         self.fnet = f;
         self.kappa = kappa;

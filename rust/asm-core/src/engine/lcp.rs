@@ -19,10 +19,11 @@ where
     /// pressure κ is the one that makes $p = p^*$ on this set (docs/observables.md §1), capped at
     /// −`max_compression_rate`. Computed in residual form, $z = c + \delta$, so that round-off
     /// scales with the residual at the centre and not with $1/\rho$ (a singular $N$).
-    /// `tol` is the residual the step aims at, relative to the force scale: at `solver_tol` the
-    /// solves go to [`Tol::REL`] of their right-hand side; above it (a stage inside a step,
-    /// see `stage_tol`) they stop once the residual is below half of it.
-    pub(super) fn prox_step(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, c: &[f64], kc: f64, tol: f64) -> (Vec<f64>, f64) {
+    /// `tol` is the residual the step aims at, relative to the force scale: the solves stop
+    /// below half of it, and at `solver_tol` also at [`Tol::REL`] of their right-hand side.
+    /// An iterative policy starts from `guess` (predicted forces) when there is one.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn prox_step(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, c: &[f64], kc: f64, tol: f64, guess: Option<&[f64]>) -> (Vec<f64>, f64) {
         let m = geo.r.len();
         let pressure = match self.ensemble {
             Ensemble::Volume => None,
@@ -42,8 +43,9 @@ where
         // already close (a settled state, a later stage) costs few iterations
         let scale = (0..m).filter(|&x| mask[x]).map(|x| geo.gamma[x].abs() + (kc * geo.r[x]).abs()).fold(0.0, f64::max);
         let tol = Tol { rel: if tol > self.acc.solver_tol { 0.0 } else { crate::solver::PCG_TOL }, abs: 0.5 * tol * scale };
+        let x0: Option<Vec<f64>> = guess.map(|g| (0..m).map(|x| if mask[x] { g[x] - cm[x] } else { 0.0 }).collect());
         let Some((target, kmax)) = pressure else {
-            self.lin.solve(j, &mut u, tol);
+            self.lin.solve_from(j, &mut u, x0.as_deref(), tol);
             let z = (0..m).map(|x| if mask[x] { cm[x] + u[x] } else { 0.0 }).collect();
             return (z, 0.0);
         };
@@ -65,7 +67,7 @@ where
             }
         }
         let mut v = u.clone();
-        let dk = self.lin.solve_constrained(j, &mut v, &rm, goal, tol);
+        let dk = self.lin.solve_constrained(j, &mut v, &rm, goal, x0.as_deref(), tol);
         let mut kappa = kc + dk;
         if !kappa.is_finite() || kappa < -kmax {
             kappa = -kmax;
@@ -97,10 +99,11 @@ where
     /// pressure gets κ and its force from the pressure. `None` when the steps do
     /// not converge: the set has no solution (the strain rate loads a state of self-stress),
     /// so a contact must open.
-    pub(super) fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64, tol: f64) -> Option<(Vec<f64>, f64)> {
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn forces_on(&mut self, j: usize, geo: &Geometry, mask: &[bool], volume: f64, start: &[f64], k0: f64, tol: f64, guess: Option<&[f64]>) -> Option<(Vec<f64>, f64)> {
         let (mut c, mut kc) = (start.to_vec(), k0);
-        for _ in 0..MAX_PROX {
-            let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc, tol);
+        for n in 0..MAX_PROX {
+            let (z, k) = self.prox_step(j, geo, mask, volume, &c, kc, tol, guess.filter(|_| n == 0));
             self.stats.prox_steps += 1;
             if self.prox_converged(j, geo, mask, &z, k, tol) {
                 let mut z = z;
@@ -202,7 +205,7 @@ where
                     });
                 }
                 let j = self.factor(cand, active, geo, epoch);
-                let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc, self.acc.solver_tol);
+                let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc, self.acc.solver_tol, None);
                 self.stats.prox_steps += 1;
                 if (0..m).all(|x| !active[x] || z[x] > 0.0) {
                     break (z, kappa);

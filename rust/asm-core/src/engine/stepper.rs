@@ -26,6 +26,8 @@ where
         let mut kap = vec![self.kappa];
         let mut len = vec![l0];
         let mut f_prev = self.fnet.clone();
+        // the stages' forces, from which the next stage's are extrapolated as PCG's start
+        let mut fs = vec![self.fnet.clone()];
         for (j, (c, row)) in BS3_STAGES.iter().enumerate() {
             let pos: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + weighted(row, &vel, a) * dt).collect();
             let l = l0 + dt * row.iter().zip(kap.iter().zip(&len)).map(|(w, (k, l))| w * k * l).sum::<f64>();
@@ -34,7 +36,9 @@ where
             self.epoch += 1;
             let geo = self.geometry(&pos, bx, &net);
             let m = self.factor(&net, &mask, &geo, self.epoch);
-            let Some((f, k)) = self.forces_on(m, &geo, &mask, l.powi(D as i32), &f_prev, kap[j], self.stage_tol()) else {
+            // linear through the stages at 0 and 1/2 to the one at 3/4
+            let guess: Option<Vec<f64>> = (j == 1).then(|| fs[1].iter().zip(&fs[0]).map(|(b, a)| b + 0.5 * (b - a)).collect());
+            let Some((f, k)) = self.forces_on(m, &geo, &mask, l.powi(D as i32), &f_prev, kap[j], self.stage_tol(), guess.as_deref()) else {
                 return Attempt::Unsolvable;
             };
             let v = self.vna_of(&net, &geo.normals, &f);
@@ -48,6 +52,7 @@ where
             vna.push(v);
             kap.push(k);
             len.push(l);
+            fs.push(f.clone());
             f_prev = f;
         }
         let mut pos1: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + weighted(&BS3_B, &vel, a) * dt).collect();
@@ -60,7 +65,9 @@ where
         self.epoch += 1;
         let geo1 = self.geometry(&pos1, bx1, &net);
         let m = self.factor(&net, &mask, &geo1, self.epoch);
-        let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &f_prev, kap[kap.len() - 1], self.acc.solver_tol) else {
+        // the quadratic through the stages at 0, 1/2 and 3/4, at the end
+        let guess: Vec<f64> = (0..fs[0].len()).map(|c| fs[0][c] / 3.0 - 2.0 * fs[1][c] + 8.0 / 3.0 * fs[2][c]).collect();
+        let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &f_prev, kap[kap.len() - 1], self.acc.solver_tol, Some(&guess)) else {
             return Attempt::Unsolvable;
         };
         vna.push(self.vna_of(&net, &geo1.normals, &f1));
