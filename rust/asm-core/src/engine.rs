@@ -187,7 +187,7 @@ impl<const D: usize> NullOps for PatternOps<'_, D> {
         self.lin.solve_exact(self.j, x);
     }
     fn probe_solve(&mut self, x: &mut [f64]) {
-        self.lin.solve(self.j, x, Tol::REL);
+        self.lin.solve(self.j, x, Tol { rel: crate::null_space::PROBE_SOLVE_TOL, abs: 0.0 });
     }
     fn st_norm2(&self, x: &[f64]) -> f64 {
         s_transpose::<D>(self.pairs, self.normals, x, self.n).iter().map(|v| v.norm_squared()).sum()

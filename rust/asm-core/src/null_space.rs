@@ -21,6 +21,11 @@ pub const NULL_TOL: f64 = 1e-12;
 /// A probe $x$ has a null component when $\rho |(N + \rho I)^{-1} x| / |x|$ is above this
 /// (at most $\rho / \lambda_{min}$, ≤ 1e-4 near jamming, without one; about $1/\sqrt{m}$ with).
 const PROBE_TOL: f64 = 1e-3;
+/// Relative residual to which a probe is solved. The residual r of y bounds what a null
+/// direction leaves of the probe's part x₀ along it: $\rho |y| \ge |x_0| - |r|$, so a probe with
+/// $|x_0| > (\text{PROBE\_TOL} + \text{this})|x|$ is still seen (typically $|x_0| \approx |x|/\sqrt{m}$,
+/// 0.013 at m = 5500), and without one the solve's error adds at most $\rho\,|r|/\lambda_{min}$.
+pub(crate) const PROBE_SOLVE_TOL: f64 = 1e-6;
 /// A combination of states of self-stress with $|\langle r|z\rangle|$ below this times $|r|$
 /// carries no pressure (see [`orthogonal_to`]).
 const PRESSURE_FREE: f64 = 1e-6;
@@ -32,8 +37,8 @@ pub(crate) trait NullOps {
     /// $x \leftarrow (N + \rho I)^{-1} x$, to round-off (inverse iteration amplifies null
     /// directions by 1/ρ only if the other directions are solved exactly).
     fn solve(&mut self, x: &mut [f64]);
-    /// $x \leftarrow (N + \rho I)^{-1} x$ to the accuracy of the solves of the forces: enough to
-    /// tell whether a probe has a null component.
+    /// $x \leftarrow (N + \rho I)^{-1} x$ to [`PROBE_SOLVE_TOL`]: enough to tell whether a probe
+    /// has a null component.
     fn probe_solve(&mut self, x: &mut [f64]) {
         self.solve(x)
     }

@@ -2,6 +2,9 @@
 //! box's dilation at constant pressure.
 use super::*;
 
+/// Relative residual of the projection's $N^{-1} r$ (see `project`).
+const PROJECTION_W_TOL: f64 = 1e-6;
+
 impl<const D: usize> Simulation<D>
 where
     Dim<D>: BroadPhase,
@@ -44,15 +47,16 @@ where
                 self.lin.solve(j, &mut lam, Tol::or_abs(0.1 * tol));
             }
             if dilates {
-                // Sherman–Morrison for the rank-one term r rᵀ/c
-                let rm = masked(&geo.r, 1.0);
-                let w = if stale {
-                    let mut w = rm.clone();
+                // Sherman–Morrison for the rank-one term r rᵀ/c; w = N⁻¹r enters the step as
+                // λ's part along it, so a relative error ε of w errs the step by ε|λ| (the gaps
+                // decide when the iteration stops)
+                let mut w = masked(&geo.r, 1.0);
+                if stale {
                     self.lin.solve_stale(j, &mut w);
-                    w
                 } else {
-                    self.lin.solve_r(j, &rm, Tol::REL)
-                };
+                    self.lin.solve(j, &mut w, Tol { rel: PROJECTION_W_TOL, abs: 0.0 });
+                }
+                let rm = masked(&geo.r, 1.0);
                 let dot = |a: &[f64]| -> f64 { (0..net.len()).filter(|&c| mask[c]).map(|c| geo.r[c] * a[c]).sum() };
                 let c = dot(&rm);
                 let coef = dot(&lam) / (c + dot(&w));
