@@ -222,7 +222,7 @@ const STAGE_RESIDUAL: f64 = 1e-4;
 /// rejected; a step that ends short is accepted and lets the next one be aimed along the
 /// cubic through both its ends (2D N = 1024 p = 100: 3.04 → 2.38 trial steps per collision,
 /// 0.92 → 0.19 rejected; 3D N = 2000 p = 100: 2.26 → 1.98).
-const LINEAR_AIM: f64 = 0.9;
+const LINEAR_AIM: f64 = 1.0;
 /// Bogacki–Shampine stages after the first: (c_j, a_j·), the stage at c_j dt from the start.
 const BS3_STAGES: [(f64, &[f64]); 2] = [(0.5, &[0.5]), (0.75, &[0.0, 0.75])];
 /// Its third-order weights (the fourth stage, at the end, is the next step's first).

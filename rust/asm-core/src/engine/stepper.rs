@@ -94,6 +94,44 @@ where
         (STAGE_RESIDUAL * self.acc.trajectory_tol).max(self.acc.solver_tol)
     }
 
+    /// The state at `t` inside the completed step `end` of length `dt` from the current state
+    /// (a gap crossing located there): the positions and box of the step's cubic Hermite
+    /// interpolant through both ends and their velocities (third order, as the step itself),
+    /// projected onto the manifold, with exact forces. `None` when the network cannot be held
+    /// there or something crosses before it: the step is then retried at `t`.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn interpolated(&mut self, dt: f64, t: f64, end: &Trial<D>, free0: &[(u32, u32, f64, f64)], ftol: f64, eh: f64) -> Option<Trial<D>> {
+        let s = t / dt;
+        let (s2, s3) = (s * s, s * s * s);
+        let (h00, h10, h01, h11) = (2.0 * s3 - 3.0 * s2 + 1.0, (s3 - 2.0 * s2 + s) * dt, 3.0 * s2 - 2.0 * s3, (s3 - s2) * dt);
+        let n = self.pos.len();
+        let mut pos: Vec<Vect<D>> = (0..n)
+            .map(|a| {
+                let v0 = self.vf(&self.pos[a], self.kappa) + self.vna[a];
+                let v1 = self.vf(&end.pos[a], end.kappa) + end.vna[a];
+                self.pos[a] * h00 + v0 * h10 + end.pos[a] * h01 + v1 * h11
+            })
+            .collect();
+        let (l0, l1) = (self.bx.length, end.bx.length);
+        let l = l0 * h00 + self.kappa * l0 * h10 + l1 * h01 + end.kappa * l1 * h11;
+        // δx/L advances exactly by the strain, as in the step
+        let mut bx = LeBox { length: l, offset: (self.bx.offset / l0 + t) * l };
+        let mut du: Vec<Vect<D>> = end.du.iter().map(|d| d * s).collect();
+        let (net, mask) = (self.net.clone(), self.mask.clone());
+        self.project(&mut pos, &mut bx, &net, &mask, &mut du).ok()?;
+        self.epoch += 1;
+        let geo = self.geometry(&pos, bx, &net);
+        let m = self.factor(&net, &mask, &geo, self.epoch);
+        let guess: Vec<f64> = self.fnet.iter().zip(&end.forces).map(|(a, b)| a + s * (b - a)).collect();
+        let (forces, kappa) = self.forces_on(m, &geo, &mask, bx.length.powi(D as i32), &end.forces, end.kappa, self.acc.solver_tol, Some(&guess))?;
+        let vna = self.vna_of(&net, &geo.normals, &forces);
+        let mut crossed = vec![false; net.len()];
+        if self.first_crossing(free0, &forces, &pos, bx, &vna, kappa, t, ftol, eh, &mut crossed) < f64::INFINITY {
+            return None;
+        }
+        Some(Trial { pos, bx, geo, forces, kappa, vna, du, next_dt: end.next_dt })
+    }
+
     /// The embedded error estimate of a step of length `dt` (the difference between its
     /// third- and second-order solutions, an upper bound of the third-order one's error) over
     /// `trajectory_tol` times the step's displacement: the step is accurate when this is at
@@ -193,6 +231,15 @@ where
                     let t = self.first_crossing(&free0, &trial.forces, &trial.pos, trial.bx, &trial.vna, trial.kappa, dt, ftol, eh, &mut shortened_by);
                     if t == f64::INFINITY {
                         break trial;
+                    }
+                    // a pair reaching contact inside the step (no force through zero): its
+                    // state there from the step's interpolant
+                    let forces_cross = (0..self.net.len()).any(|c| self.mask[c] && trial.forces[c] < -ftol && self.held.binary_search(&self.net[c]).is_err());
+                    if !forces_cross && t > dt_floor && t < dt {
+                        if let Some(at) = self.interpolated(dt, t, &trial, &free0, ftol, eh) {
+                            dt = t;
+                            break at;
+                        }
                     }
                     (t, Some(trial))
                 }
