@@ -218,10 +218,10 @@ pub const SINGULAR_RESPONSE: f64 = 1e-6;
 const STAGE_RESIDUAL: f64 = 1e-4;
 /// A step whose collisions are predicted linearly (no step before it to extrapolate along:
 /// the first after an event) is aimed at this fraction of the earliest predicted time.
-/// Approaching pairs mostly accelerate, so the full time overshoots and the trial is
-/// rejected; a step that ends short is accepted and lets the next one be aimed along the
-/// cubic through both its ends (2D N = 1024 p = 100: 3.04 → 2.38 trial steps per collision,
-/// 0.92 → 0.19 rejected; 3D N = 2000 p = 100: 2.26 → 1.98).
+/// Approaching pairs mostly accelerate, so the step overshoots, and the pair lands inside it
+/// on the step's interpolant (`interpolated`); one that ends short lets the next step be
+/// aimed along the cubic through both its ends. 2D N = 1024 p = 100, trial steps and solves
+/// per collision: 0.9, 2.24 and 68.9; 1.0, 1.45 and 64.2; 1.1, 1.23 and 65.7.
 const LINEAR_AIM: f64 = 1.0;
 /// Bogacki–Shampine stages after the first: (c_j, a_j·), the stage at c_j dt from the start.
 const BS3_STAGES: [(f64, &[f64]); 2] = [(0.5, &[0.5]), (0.75, &[0.0, 0.75])];
