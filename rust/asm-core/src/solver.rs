@@ -1026,8 +1026,10 @@ impl Factors {
             if let Some(k) = self.latest() {
                 let p = &self.entries[k].m;
                 let map = index_map(a.pairs(), p.pairs());
-                // its own border, so that the next solves set theirs up as they would without
-                let mut border = a.aside_border.take();
+                // its own border, so that the next solves set theirs up as they would without;
+                // a first one starts from a copy of the latest border's solves with this
+                // factor (the contacts new since it, at these positions), which it only reads
+                let mut border = a.aside_border.take().or_else(|| self.border.clone());
                 let ok = pcg(a, p, self.entries[k].stamp, &map, &mut border, &mut [b], &[None], tol, &mut self.counts)[0].is_some();
                 a.aside_border = border;
                 if ok {

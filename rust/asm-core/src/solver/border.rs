@@ -20,6 +20,7 @@ const SCHUR_LIMIT: f64 = 1e6;
 /// (new since) border it with their rows of the matrix at set-up and the Schur complement
 /// $C - B^\top F^{-1} B$. A collision or an opening then costs CG no more iterations than a
 /// step of the positions, and the factor lasts until the positions have moved on.
+#[derive(Clone)]
 pub(super) struct Border {
     /// The factor (its stamp), and the pattern and active contacts of the matrix it was
     /// built for (indices below are into that pattern).
@@ -47,7 +48,7 @@ pub(super) struct Border {
 
 /// Solves with one factor for [`Border`]: $F^{-1} e_t$ of removed contacts t, and
 /// $F^{-1} B_w$ of new contacts w with the rows $B_w$ they were computed for.
-#[derive(Default)]
+#[derive(Clone, Default)]
 struct Columns {
     removed: Vec<(usize, Vec<f64>)>,
     new: Vec<((u32, u32), Vec<(usize, f64)>, Vec<f64>)>,
