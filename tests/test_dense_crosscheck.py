@@ -128,3 +128,26 @@ def test_power_balance_and_stress_formulas(samples):
             assert power == pytest.approx(s["shear_stress"] * omega, rel=1e-10)
         else:
             assert power == pytest.approx((sigma - s["kappa"] * D * p) * omega, rel=1e-10)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("p_cold", [1.0, 0.1])
+def test_cold_start_with_many_openings_equals_dense_lcp(dim, p_cold):
+    """A packing prepared at p = 100 read back at a pressure 100 or 1000 times lower: the
+    box dilates (κ > 0) and a quarter to a half of the touching pairs open in one LCP, the
+    bulk exchanges of its active set (block principal pivoting) at work. The forces equal the
+    dense LCP at the engine's κ, and the pressure is the target."""
+    sim = asm_rs.Simulation.prepare(dim=dim, n=128, pressure=100.0, seed=5, equilibration_strain=0.05)
+    s = dense.snapshot(sim)
+    cold = asm_rs.Simulation.from_state(s["positions"], s["radii"], s["box_length"],
+                                        lees_edwards_offset=s["offset"], ensemble="pressure",
+                                        pressure=p_cold, max_compression_rate=1e3)
+    c = dense.snapshot(cold)
+    assert len(s["contacts"]) - len(c["contacts"]) >= 50
+    assert c["kappa"] > 0
+    assert c["pressure"] == pytest.approx(p_cold, rel=1e-12)
+    st = dense.solve_state(*geometry(c), kappa=c["kappa"])
+    _, fe, fd = dense.aligned_forces(c["contacts"], c["forces"], st["pairs"], st["f"])
+    assert dense.forces_unique(st["S"], st["f"])
+    assert np.linalg.norm(fe - fd) <= 1e-8 * np.linalg.norm(fd)
+    assert np.linalg.norm(c["nonaffine"] - st["V_na"]) <= 1e-8 * np.linalg.norm(st["V_na"])

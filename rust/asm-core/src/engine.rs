@@ -216,6 +216,13 @@ pub const SINGULAR_RESPONSE: f64 = 1e-6;
 /// of `trajectory_tol`: the stage velocities err by about this fraction of the tolerance
 /// (amplified by at most $1/\sqrt{\lambda_{min}(N)}$), which the error estimate sees as noise.
 const STAGE_RESIDUAL: f64 = 1e-4;
+/// Solves of block principal pivoting at most, before Lawson–Hanson goes on (see
+/// `lawson_hanson_prox`).
+const BULK_PIVOTS: usize = 6;
+/// Active contacts with z ≤ 0 at the first solve up to which the LCP goes by Lawson–Hanson's
+/// ratio test from the start (one leaves per solve; block pivoting drops them all and may
+/// bring some back, a solve more when they are few).
+const LAWSON_HANSON_BELOW: usize = 2;
 /// A step whose collisions are predicted linearly (no step before it to extrapolate along:
 /// the first after an event) is aimed at this fraction of the earliest predicted time.
 /// Approaching pairs mostly accelerate, so the step overshoots, and the pair lands inside it

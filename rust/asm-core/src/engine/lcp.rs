@@ -194,6 +194,54 @@ where
         // tried again in this subproblem
         let mut refused = vec![false; m];
         let mut added = usize::MAX;
+        // block principal pivoting (Kim and Park, 2011) while it makes progress: every active
+        // candidate with z ≤ 0 and every inactive one with a negative gradient flip at once,
+        // as long as the number of them falls. Contacts open in bulk at a collision, where
+        // Lawson–Hanson drops one per solve. It stops after a solve: the solution, or its
+        // positive part, from which Lawson–Hanson below goes on (feasible, and it ends at the
+        // same unique solution)
+        let mut infeasible = usize::MAX;
+        for bulk in 0.. {
+            iter += 1;
+            let j = self.factor(cand, active, geo, epoch);
+            let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc, self.acc.solver_tol, None);
+            self.stats.prox_steps += 1;
+            let vna = self.vna_of(cand, &geo.normals, &z);
+            let flip: Vec<usize> = (0..m)
+                .filter(|&x| {
+                    if active[x] {
+                        return z[x] <= 0.0;
+                    }
+                    if geo.gap[x] >= eh {
+                        return false;
+                    }
+                    let (i, k) = cand[x];
+                    let d = Self::separation(&self.pos, self.bx, i, k);
+                    self.radial_velocity(&d, &vna, kappa, i, k) - PROX_SHIFT * c[x] < -wtol
+                })
+                .collect();
+            if flip.is_empty() {
+                f.copy_from_slice(&z);
+                self.stats.lcp_iterations += 1;
+                return Ok(kappa);
+            }
+            if bulk == 0 && flip.len() <= LAWSON_HANSON_BELOW && flip.iter().all(|&x| active[x]) {
+                // a few openings: Lawson–Hanson's ratio test from the start, as below
+                ratio_step(f, &z, active);
+                break;
+            }
+            if flip.len() >= infeasible || bulk + 1 == BULK_PIVOTS {
+                for x in 0..m {
+                    active[x] &= z[x] > 0.0;
+                    f[x] = if active[x] { z[x] } else { 0.0 };
+                }
+                break;
+            }
+            infeasible = flip.len();
+            for x in flip {
+                active[x] = !active[x];
+            }
+        }
         loop {
             // inner loop: the unconstrained solve on the active set, ratio test toward it
             let (z, kappa) = loop {
@@ -214,28 +262,7 @@ where
                     refused[added] = true;
                 }
                 added = usize::MAX;
-                let mut alpha = f64::INFINITY;
-                let mut arg = usize::MAX;
-                for x in (0..m).filter(|&x| active[x] && z[x] <= 0.0) {
-                    // a contact already at f = 0 (z = 0 too for an unloaded one: 0/0) leaves at once
-                    let a = if f[x] > 0.0 { f[x] / (f[x] - z[x]) } else { 0.0 };
-                    if a < alpha {
-                        alpha = a;
-                        arg = x;
-                    }
-                }
-                // a contact still at f = 0 whose solve is positive stays: from a cold start
-                // (every f = 0, α = 0) only the blocking ones leave, not the whole set
-                for x in 0..m {
-                    if !active[x] {
-                        continue;
-                    }
-                    f[x] += alpha * (z[x] - f[x]);
-                    if x == arg || (f[x] <= 0.0 && z[x] <= 0.0) {
-                        f[x] = 0.0;
-                        active[x] = false;
-                    }
-                }
+                ratio_step(f, &z, active);
             };
             f.copy_from_slice(&z);
             self.stats.lcp_iterations += 1;
@@ -276,5 +303,33 @@ where
         self.kappa = kappa;
         self.commit();
         Ok((0..m).filter(|&c| was_active[c] && !self.mask[c]).collect())
+    }
+}
+
+/// Lawson–Hanson's ratio test: the feasible forces `f` move toward the solve `z` on the active
+/// set until the first active contact reaches zero, which leaves the set.
+fn ratio_step(f: &mut [f64], z: &[f64], active: &mut [bool]) {
+    let m = f.len();
+    let mut alpha = f64::INFINITY;
+    let mut arg = usize::MAX;
+    for x in (0..m).filter(|&x| active[x] && z[x] <= 0.0) {
+        // a contact already at f = 0 (z = 0 too for an unloaded one: 0/0) leaves at once
+        let a = if f[x] > 0.0 { f[x] / (f[x] - z[x]) } else { 0.0 };
+        if a < alpha {
+            alpha = a;
+            arg = x;
+        }
+    }
+    // a contact still at f = 0 whose solve is positive stays: from a cold start (every f = 0,
+    // α = 0) only the blocking ones leave, not the whole set
+    for x in 0..m {
+        if !active[x] {
+            continue;
+        }
+        f[x] += alpha * (z[x] - f[x]);
+        if x == arg || (f[x] <= 0.0 && z[x] <= 0.0) {
+            f[x] = 0.0;
+            active[x] = false;
+        }
     }
 }
