@@ -3,7 +3,7 @@
 use super::*;
 
 /// Relative residual of the projection's $N^{-1} r$ (see `project`).
-const PROJECTION_W_TOL: f64 = 1e-3;
+const PROJECTION_W_TOL: f64 = 1e-6;
 
 impl<const D: usize> Simulation<D>
 where
