@@ -1273,11 +1273,10 @@ mod tests {
         }
     }
 
-    #[test]
-    fn two_columns_at_once_are_each_solved_as_alone() {
-        // fewer contacts than degrees of freedom (N regular); a stale preconditioner (other
-        // normals), so that PCG iterates; and a guess for one
-        // column only, so that the two converge at different iterations
+    /// A ring of 31 disks with chords (fewer contacts than degrees of freedom: N regular), and
+    /// two factors of it at other normals: the stale preconditioner, and the matrix (factored
+    /// too, for a direct solve to compare with).
+    fn stale_ring() -> (NMatrix, NMatrix) {
         let pairs: Vec<(u32, u32)> = (0..31u32).flat_map(|i| [(i, (i + 1) % 31), (i, (i + 5) % 31)]).filter(|&(i, k)| k == (i + 1) % 31 || i % 2 == 0).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
         let m = pairs.len();
         let normals_at = |phase: f64| -> Vec<f64> { (0..m).flat_map(|c| { let t = 0.7 * c as f64 + phase * (c as f64).sin(); [t.cos(), t.sin()] }).collect() };
@@ -1285,8 +1284,17 @@ mod tests {
         let mut p = NMatrix::new(&pairs, 31);
         p.factor(&normals_at(0.0), 2, &all, 1e-12);
         let mut a = NMatrix::new(&pairs, 31);
-        a.assemble(&normals_at(0.05), 2, &all, 1e-12);
-        let map: Vec<usize> = (0..m).collect();
+        a.factor(&normals_at(0.05), 2, &all, 1e-12);
+        (p, a)
+    }
+
+    #[test]
+    fn two_columns_at_once_are_each_solved_as_alone() {
+        // fewer contacts than degrees of freedom (N regular); a stale preconditioner (other
+        // normals), so that PCG iterates; and a guess for one
+        // column only, so that the two converge at different iterations
+        let (p, a) = stale_ring();
+        let (m, map): (usize, Vec<usize>) = (a.dim(), (0..a.dim()).collect());
         let b1: Vec<f64> = (0..m).map(|c| (c as f64).sin() + 2.0).collect();
         let b2: Vec<f64> = (0..m).map(|c| (c as f64 * 0.3).cos()).collect();
         let alone = |b: &[f64], x0: Option<&[f64]>| {
@@ -1318,15 +1326,8 @@ mod tests {
     fn projected_pcg_solves_the_constrained_system() {
         // a stale factor (other normals) preconditions the constrained solve; its solution
         // against the direct one of the same system: x = u − θ w, θ = (rᵀu − s)/(rᵀw)
-        let pairs: Vec<(u32, u32)> = (0..31u32).flat_map(|i| [(i, (i + 1) % 31), (i, (i + 5) % 31)]).filter(|&(i, k)| k == (i + 1) % 31 || i % 2 == 0).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
-        let m = pairs.len();
-        let normals_at = |phase: f64| -> Vec<f64> { (0..m).flat_map(|c| { let t = 0.7 * c as f64 + phase * (c as f64).sin(); [t.cos(), t.sin()] }).collect() };
-        let all = vec![true; m];
-        let mut p = NMatrix::new(&pairs, 31);
-        p.factor(&normals_at(0.0), 2, &all, 1e-12);
-        let mut a = NMatrix::new(&pairs, 31);
-        a.factor(&normals_at(0.05), 2, &all, 1e-12);
-        let map: Vec<usize> = (0..m).collect();
+        let (p, a) = stale_ring();
+        let (m, map): (usize, Vec<usize>) = (a.dim(), (0..a.dim()).collect());
         let b: Vec<f64> = (0..m).map(|c| (c as f64).sin() + 0.5).collect();
         let r: Vec<f64> = (0..m).map(|c| 1.0 + 0.1 * (c as f64 * 0.3).cos()).collect();
         let s = 3.0;

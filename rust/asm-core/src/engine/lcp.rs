@@ -212,12 +212,7 @@ where
                     if active[x] {
                         return z[x] <= 0.0;
                     }
-                    if geo.gap[x] >= eh {
-                        return false;
-                    }
-                    let (i, k) = cand[x];
-                    let d = Self::separation(&self.pos, self.bx, i, k);
-                    self.radial_velocity(&d, &vna, kappa, i, k) - PROX_SHIFT * c[x] < -wtol
+                    geo.gap[x] < eh && self.joining_rate(cand, &vna, kappa, c, x) < -wtol
                 })
                 .collect();
             if flip.is_empty() {
@@ -271,9 +266,7 @@ where
             let vna = self.vna_of(cand, &geo.normals, f);
             let mut worst = (-wtol, usize::MAX);
             for x in (0..m).filter(|&x| !active[x] && !refused[x] && geo.gap[x] < eh) {
-                let (i, k) = cand[x];
-                let d = Self::separation(&self.pos, self.bx, i, k);
-                let w = self.radial_velocity(&d, &vna, kappa, i, k) - PROX_SHIFT * c[x];
+                let w = self.joining_rate(cand, &vna, kappa, c, x);
                 if w < worst.0 {
                     worst = (w, x);
                 }
@@ -284,6 +277,15 @@ where
             active[worst.1] = true;
             added = worst.1;
         }
+    }
+
+    /// The gradient of a proximal subproblem (centre `c`) at the inactive candidate `x`: its
+    /// radial velocity at the non-affine velocities `vna` and κ `kappa`, less ρ c_x. It joins
+    /// the active set when this is negative (it would close).
+    fn joining_rate(&self, cand: &[(u32, u32)], vna: &[Vect<D>], kappa: f64, c: &[f64], x: usize) -> f64 {
+        let (i, k) = cand[x];
+        let d = Self::separation(&self.pos, self.bx, i, k);
+        self.radial_velocity(&d, vna, kappa, i, k) - PROX_SHIFT * c[x]
     }
 
     /// Solves the LCP over the candidate pairs `cand` (sorted; they become the pattern of N),
