@@ -43,9 +43,7 @@ where
             };
             let v = self.vna_of(&net, &geo.normals, &f);
             if early && j + 1 == BS3_STAGES.len() {
-                // gaps only: this stage's forces are solved to `stage_tol`, not to `force_tol`,
-                // so a force near zero is judged at the end of the step
-                let t = self.first_crossing(free0, &f, &pos, bx, &v, k, c * dt, f64::INFINITY, eh, crossed);
+                let t = self.first_crossing(free0, &f, &pos, bx, &v, k, c * dt, ftol, eh, crossed);
                 if t < 0.9 * c * dt {
                     return Attempt::Early(t);
                 }
