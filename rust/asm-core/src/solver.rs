@@ -1068,7 +1068,8 @@ impl Factors {
         self.entries[j].m.mul(x, y);
     }
 
-    /// [`Factors::solve`] of `b` and [`Factors::solve_r`] of `r` together: when both need a
+    /// [`Factors::solve`] of `b` and of `r` together, the latter ($(N + \rho I)^{-1} r$) kept
+    /// once per assembly and started from the last one of this pattern: when both need a
     /// solve, they share every pass over the factor (the direct solve, or each application
     /// of PCG's preconditioner), each column's arithmetic as if it were alone.
     pub fn solve_with_r(&mut self, j: usize, b: &mut [f64], r: &[f64], tol: Tol) -> Vec<f64> {
@@ -1164,19 +1165,6 @@ impl Factors {
         let mut con = Constraint { r, s, theta: 0.0 };
         let it = pcg_on(a, p, self.entries[k].stamp, &map, &mut self.border, &mut [b], &[x0], tol, Some(&mut con), &mut self.counts)[0]?;
         Some((it, con.theta))
-    }
-
-    /// $(N + \rho I)^{-1} r$ for matrix `j`, computed once per assembly.
-    /// An iterative policy starts from the last one of this pattern (at nearby positions).
-    pub fn solve_r(&mut self, j: usize, r: &[f64], tol: Tol) -> Vec<f64> {
-        if !self.entries[j].w_current {
-            let mut w = r.to_vec();
-            let last = std::mem::take(&mut self.entries[j].w);
-            self.solve_from(j, &mut w, (last.len() == r.len()).then_some(&last[..]), tol);
-            self.entries[j].w = w;
-            self.entries[j].w_current = true;
-        }
-        self.entries[j].w.clone()
     }
 }
 #[cfg(test)]

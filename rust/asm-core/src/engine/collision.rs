@@ -155,28 +155,13 @@ where
         cand.insert(at, (i, k));
         let mut f0 = self.forces.clone();
         f0.insert(at, 0.0);
-        let all = vec![true; cand.len()];
-        // the pair closed exactly together with the contacts (it is within the event
-        // tolerance of touching): the response and the LCP are of that state, and the
-        // projection after them finds nothing to move. Where the pair closes a state of
-        // self-stress whose gaps cannot all close, the projection stalls: the state stays as
-        // it was, and the projection after the LCP, on the network it leaves, settles it
-        let mut pos = self.pos.clone();
-        let mut bx = self.bx;
-        let mut du = vec![Vect::<D>::zeros(); pos.len()];
-        if let Ok(moved) = self.project(&mut pos, &mut bx, &cand, &all, &mut du) {
-            self.pos = pos;
-            self.bx = bx;
-            if moved {
-                self.epoch += 1;
-            }
-        }
         let before: Vec<((u32, u32), f64)> = self
             .contacts
             .iter()
             .cloned()
             .zip(self.forces.iter().cloned())
             .collect();
+        let all = vec![true; cand.len()];
         let want_fields = Observe::due(self.observe.fields_every, index);
         let (mut f_coll, mut omega_v, mut omega_c, mut delta_sigma) = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
         let mut fields = None;

@@ -1,6 +1,6 @@
 //! Forces: the exact solve on a fixed network (proximal steps, the minimum-norm rule along
-//! states of self-stress) and the LCP over contact candidates (Lawson–Hanson on proximal
-//! subproblems).
+//! states of self-stress) and the LCP over contact candidates (block principal pivoting, then
+//! Lawson–Hanson, on proximal subproblems).
 use super::*;
 
 impl<const D: usize> Simulation<D>
