@@ -555,7 +555,7 @@ struct Constraint<'a> {
 /// one preconditioner pass more than PCG alone (for $P^{-1} r$), and no solve of
 /// $(N + \rho I)^{-1} r$.
 #[allow(clippy::too_many_arguments)]
-fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol, mut con: Option<&mut Constraint>, counts: &mut SolveCounts) -> Vec<Option<usize>> {
+fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol, con: Option<&mut Constraint>, counts: &mut SolveCounts) -> Vec<Option<usize>> {
     let m = a.dim();
     let k = bs.len();
     let Some(pmask) = p.factor_mask.as_ref() else {
@@ -751,7 +751,7 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
             }
         }
     }
-    if let (Some(cn), Some(Some(it))) = (con.as_deref_mut(), out[0]) {
+    if let (Some(cn), Some(Some(it))) = (con, out[0]) {
         // b − (N + ρI)x = θ r at the least-squares θ
         cn.theta = theta + dot(cn.r, &r[0]) / rr;
         if it == 0 {
@@ -915,18 +915,7 @@ impl Factors {
         if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
             let before = self.counts;
             if let Some(it) = self.pcg_latest(j, b, x0, tol) {
-                // refactorise once this solve cost more than the average solve since the
-                // last factorisation, that factorisation and the border's set-up solves
-                // included (a restart rule that minimises the mean cost while the
-                // iterations grow with the staleness)
-                let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
-                let cost = it as f64 * iteration;
-                self.since_flops += self.setup_flops(before, iteration);
-                self.since_flops += cost;
-                self.since_solves += 1;
-                if cost * self.since_solves as f64 > self.since_flops {
-                    self.refresh(j);
-                }
+                self.restart_rule(j, before, &[it], 0);
                 return;
             }
             // not converged: a fresh factor, then PCG once more if it is not of `j` itself
@@ -1011,6 +1000,26 @@ impl Factors {
         self.counts.solves += 1;
     }
 
+    /// After PCG solves on matrix `j` since the counts `before`, of `passes` passes over the
+    /// factor each (`own` passes among them outside the CG iterations): refactorises once a
+    /// solve cost more than the average solve since the last factorisation, that
+    /// factorisation and the border's set-up solves included (a restart rule that minimises
+    /// the mean cost while the iterations grow with the staleness).
+    fn restart_rule(&mut self, j: usize, before: SolveCounts, passes: &[usize], own: usize) {
+        let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
+        self.since_flops += self.setup_flops(before, iteration) - own as f64 * iteration;
+        let mut refresh = false;
+        for &n in passes {
+            let cost = n as f64 * iteration;
+            self.since_flops += cost;
+            self.since_solves += 1;
+            refresh |= cost * self.since_solves as f64 > self.since_flops;
+        }
+        if refresh {
+            self.refresh(j);
+        }
+    }
+
     /// Flops of the border's set-up solves since the counts `before` (the solves that were
     /// not PCG iterations), in units of `iteration` flops each.
     fn setup_flops(&self, before: SolveCounts, iteration: f64) -> f64 {
@@ -1084,19 +1093,7 @@ impl Factors {
             let before = self.counts;
             let its = self.pcg_latest_columns(j, &mut [&mut *b, &mut w], &[None, x0], tol);
             if let [Some(ib), Some(iw)] = its[..] {
-                // the restart rule of `solve_from`, once per solve
-                let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
-                self.since_flops += self.setup_flops(before, iteration);
-                let mut refresh = false;
-                for it in [ib, iw] {
-                    let cost = it as f64 * iteration;
-                    self.since_flops += cost;
-                    self.since_solves += 1;
-                    refresh |= cost * self.since_solves as f64 > self.since_flops;
-                }
-                if refresh {
-                    self.refresh(j);
-                }
+                self.restart_rule(j, before, &[ib, iw], 0);
             } else {
                 // either did not converge: each on its own, as `solve_from` does
                 if its[0].is_none() {
@@ -1132,14 +1129,7 @@ impl Factors {
             let before = self.counts;
             if let Some((it, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
                 // the pass for P⁻¹r is this solve's, not the border's set-up
-                let iteration = self.entries[self.latest().unwrap()].m.iteration_flops();
-                let cost = (it + 1) as f64 * iteration;
-                self.since_flops += self.setup_flops(before, iteration) - iteration;
-                self.since_flops += cost;
-                self.since_solves += 1;
-                if cost * self.since_solves as f64 > self.since_flops {
-                    self.refresh(j);
-                }
+                self.restart_rule(j, before, &[it + 1], 1);
                 return theta;
             }
             if self.refresh(j) {

@@ -141,12 +141,8 @@ pub(super) fn predicted_contact(h: f64, d: f64, before: Option<(f64, f64, f64)>,
 /// the secant).
 pub(super) fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64, level: f64) -> f64 {
     let p = |s: f64| {
-        let s2 = s * s;
-        let s3 = s2 * s;
-        -level + (2.0 * s3 - 3.0 * s2 + 1.0) * h0
-            + (s3 - 2.0 * s2 + s) * dt * d0
-            + (-2.0 * s3 + 3.0 * s2) * h1
-            + (s3 - s2) * dt * d1
+        let [a0, b0, a1, b1] = hermite(s, dt);
+        -level + a0 * h0 + b0 * d0 + a1 * h1 + b1 * d1
     };
     if h0 <= level {
         return 0.0;
@@ -174,4 +170,11 @@ pub(super) fn hermite_first_root(h0: f64, d0: f64, h1: f64, d1: f64, dt: f64, le
         }
     }
     dt * hi
+}
+
+/// The cubic Hermite basis at the fraction `s` of an interval of length `dt`: the weights of
+/// the values at its ends and of their derivatives (those times `dt`), `[v0, d0, v1, d1]`.
+pub(super) fn hermite(s: f64, dt: f64) -> [f64; 4] {
+    let (s2, s3) = (s * s, s * s * s);
+    [2.0 * s3 - 3.0 * s2 + 1.0, (s3 - 2.0 * s2 + s) * dt, 3.0 * s2 - 2.0 * s3, (s3 - s2) * dt]
 }

@@ -50,13 +50,13 @@ where
                 // Sherman–Morrison for the rank-one term r rᵀ/c; w = N⁻¹r enters the step as
                 // λ's part along it, so a relative error ε of w errs the step by ε|λ| (the gaps
                 // decide when the iteration stops)
-                let mut w = masked(&geo.r, 1.0);
+                let rm = masked(&geo.r, 1.0);
+                let mut w = rm.clone();
                 if stale {
                     self.lin.solve_stale(j, &mut w);
                 } else {
                     self.lin.solve(j, &mut w, Tol { rel: PROJECTION_W_TOL, abs: 0.0 });
                 }
-                let rm = masked(&geo.r, 1.0);
                 let dot = |a: &[f64]| -> f64 { (0..net.len()).filter(|&c| mask[c]).map(|c| geo.r[c] * a[c]).sum() };
                 let c = dot(&rm);
                 let coef = dot(&lam) / (c + dot(&w));

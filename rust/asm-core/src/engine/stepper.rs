@@ -1,7 +1,7 @@
 //! The step between events: a Bogacki–Shampine step on the fixed network under its
 //! embedded error estimate, retried shorter or cut at the first crossing, then accepted and
 //! the events at its end resolved; and the neighbour list it keeps.
-use super::event_location::{crossing_level, predicted_contact};
+use super::event_location::{crossing_level, hermite, predicted_contact};
 use super::*;
 
 impl<const D: usize> Simulation<D>
@@ -25,8 +25,7 @@ where
         let mut vna = vec![self.vna.clone()];
         let mut kap = vec![self.kappa];
         let mut len = vec![l0];
-        let mut f_prev = self.fnet.clone();
-        // the stages' forces, from which the next stage's are extrapolated as PCG's start
+        // the stages' forces: each solve's centre is the last, and its start extrapolated
         let mut fs = vec![self.fnet.clone()];
         for (j, (c, row)) in BS3_STAGES.iter().enumerate() {
             let pos: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + weighted(row, &vel, a) * dt).collect();
@@ -38,7 +37,7 @@ where
             let m = self.factor(&net, &mask, &geo, self.epoch);
             // linear through the stages at 0 and 1/2 to the one at 3/4
             let guess: Option<Vec<f64>> = (j == 1).then(|| fs[1].iter().zip(&fs[0]).map(|(b, a)| b + 0.5 * (b - a)).collect());
-            let Some((f, k)) = self.forces_on(m, &geo, &mask, l.powi(D as i32), &f_prev, kap[j], self.stage_tol(), guess.as_deref()) else {
+            let Some((f, k)) = self.forces_on(m, &geo, &mask, l.powi(D as i32), &fs[j], kap[j], self.stage_tol(), guess.as_deref()) else {
                 return Attempt::Unsolvable;
             };
             let v = self.vna_of(&net, &geo.normals, &f);
@@ -52,8 +51,7 @@ where
             vna.push(v);
             kap.push(k);
             len.push(l);
-            fs.push(f.clone());
-            f_prev = f;
+            fs.push(f);
         }
         let mut pos1: Vec<Vect<D>> = (0..n).map(|a| self.pos[a] + weighted(&BS3_B, &vel, a) * dt).collect();
         let mut du: Vec<Vect<D>> = (0..n).map(|a| weighted(&BS3_B, &vna, a) * dt).collect();
@@ -67,7 +65,7 @@ where
         let m = self.factor(&net, &mask, &geo1, self.epoch);
         // the quadratic through the stages at 0, 1/2 and 3/4, at the end
         let guess: Vec<f64> = (0..fs[0].len()).map(|c| fs[0][c] / 3.0 - 2.0 * fs[1][c] + 8.0 / 3.0 * fs[2][c]).collect();
-        let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &f_prev, kap[kap.len() - 1], self.acc.solver_tol, Some(&guess)) else {
+        let Some((f1, k1)) = self.forces_on(m, &geo1, &mask, bx1.length.powi(D as i32), &fs[fs.len() - 1], kap[kap.len() - 1], self.acc.solver_tol, Some(&guess)) else {
             return Attempt::Unsolvable;
         };
         vna.push(self.vna_of(&net, &geo1.normals, &f1));
@@ -102,8 +100,7 @@ where
     #[allow(clippy::too_many_arguments)]
     pub(super) fn interpolated(&mut self, dt: f64, t: f64, end: &Trial<D>, free0: &[(u32, u32, f64, f64)], ftol: f64, eh: f64) -> Option<Trial<D>> {
         let s = t / dt;
-        let (s2, s3) = (s * s, s * s * s);
-        let (h00, h10, h01, h11) = (2.0 * s3 - 3.0 * s2 + 1.0, (s3 - 2.0 * s2 + s) * dt, 3.0 * s2 - 2.0 * s3, (s3 - s2) * dt);
+        let [h00, h10, h01, h11] = hermite(s, dt);
         let n = self.pos.len();
         let mut pos: Vec<Vect<D>> = (0..n)
             .map(|a| {
