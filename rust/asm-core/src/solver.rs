@@ -1053,6 +1053,13 @@ impl Factors {
         self.counts.solves += 1;
     }
 
+    /// [`Factors::solve_stale`] for two right-hand sides, column-major in `b`, in one pass
+    /// over the factor.
+    pub fn solve_stale_pair(&mut self, j: usize, b: &mut [f64]) {
+        self.entries[j].m.solve_columns_in_place(b, 2);
+        self.counts.solves += 2;
+    }
+
     /// The contacts of matrix `j`.
     pub fn pairs(&self, j: usize) -> &[(u32, u32)] {
         self.entries[j].m.pairs()
