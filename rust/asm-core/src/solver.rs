@@ -558,7 +558,8 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
         return vec![None; k];
     };
     let act: Vec<usize> = (0..m).filter(|&c| a.active[c]).collect();
-    let dot = |u: &[f64], v: &[f64]| -> f64 { act.iter().map(|&c| u[c] * v[c]).sum() };
+    let rows = Rows { act: &act, all: act.len() == m };
+    let dot = |u: &[f64], v: &[f64]| -> f64 { rows.dot(u, v) };
     let mut out: Vec<Option<Option<usize>>> = vec![None; k];
     let mut stop = vec![0.0; k];
     let mut x = vec![vec![0.0; m]; k];
@@ -663,7 +664,7 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
             return;
         }
         let t = dot(rc, g) / rr;
-        act.iter().for_each(|&c| g[c] -= t * rc[c]);
+        rows.axpy(-t, rc, g);
         *theta += t;
     };
     // the constraint: P⁻¹r, and a feasible start (the guess moved along P⁻¹r onto rᵀx = s)
@@ -698,7 +699,7 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
         }
         for &i in cols {
             let t = dot(rc, &z[i]) / rpr;
-            act.iter().for_each(|&c| z[i][c] -= t * pr[c]);
+            rows.axpy(-t, &pr, &mut z[i]);
         }
     };
     if !cols.is_empty() {
@@ -712,19 +713,15 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
             let (x, r, d) = (&mut x[i], &mut r[i], &d[i]);
             counts.pcg_iterations += 1;
             a.mul(d, &mut q);
-            for &c in &act {
-                q[c] += a.shift * d[c];
-            }
+            rows.axpy(a.shift, d, &mut q);
             let dq = dot(d, &q);
             if !(dq > 0.0 && rz[i] > 0.0) {
                 out[i] = Some(None);
                 continue;
             }
             let alpha = rz[i] / dq;
-            for &c in &act {
-                x[c] += alpha * d[c];
-                r[c] -= alpha * q[c];
-            }
+            rows.axpy(alpha, d, x);
+            rows.axpy(-alpha, &q, r);
             shift(r, &mut theta);
             if norm(r) <= stop[i] {
                 bs[i].copy_from_slice(x);
@@ -742,9 +739,7 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
             let rz_new = dot(&r[i], z);
             let beta = rz_new / rz[i];
             rz[i] = rz_new;
-            for &c in &act {
-                d[c] = z[c] + beta * d[c];
-            }
+            rows.xpby(z, beta, d);
         }
     }
     if let (Some(cn), Some(Some(it))) = (con, out[0]) {
@@ -755,6 +750,41 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
         }
     }
     out.into_iter().map(|o| o.flatten()).collect()
+}
+
+/// The rows a PCG iterates on, `act`: with `all`, every row of its vectors (contiguous loops);
+/// otherwise the vectors are zero off them.
+struct Rows<'a> {
+    act: &'a [usize],
+    all: bool,
+}
+
+impl Rows<'_> {
+    fn dot(&self, u: &[f64], v: &[f64]) -> f64 {
+        if self.all {
+            u.iter().zip(v).map(|(a, b)| a * b).sum()
+        } else {
+            self.act.iter().map(|&c| u[c] * v[c]).sum()
+        }
+    }
+
+    /// y += a x
+    fn axpy(&self, a: f64, x: &[f64], y: &mut [f64]) {
+        if self.all {
+            y.iter_mut().zip(x).for_each(|(y, x)| *y += a * x);
+        } else {
+            self.act.iter().for_each(|&c| y[c] += a * x[c]);
+        }
+    }
+
+    /// y = x + b y
+    fn xpby(&self, x: &[f64], b: f64, y: &mut [f64]) {
+        if self.all {
+            y.iter_mut().zip(x).for_each(|(y, x)| *y = x + b * *y);
+        } else {
+            self.act.iter().for_each(|&c| y[c] = x[c] + b * y[c]);
+        }
+    }
 }
 
 /// The order of the contacts `pairs` that follows `order` of the pattern `other` (both
