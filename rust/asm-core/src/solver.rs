@@ -502,15 +502,16 @@ impl NMatrix {
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
         y.iter_mut().for_each(|v| *v = 0.0);
         for (j, w) in self.col_ptr.windows(2).enumerate() {
-            // the diagonal is the first entry of its column
+            // the diagonal is the first entry of its column; y_j is complete after its column
+            // (the rows below it come later), so it is summed in a register
             let diag = if self.active[j] { self.values[w[0]] - self.shift } else { self.values[w[0]] };
-            y[j] += diag * x[j];
-            for e in w[0] + 1..w[1] {
-                let i = self.row_idx[e];
-                let v = self.values[e];
-                y[i] += v * x[j];
-                y[j] += v * x[i];
+            let xj = x[j];
+            let mut yj = y[j] + diag * xj;
+            for (&i, &v) in self.row_idx[w[0] + 1..w[1]].iter().zip(&self.values[w[0] + 1..w[1]]) {
+                y[i] += v * xj;
+                yj += v * x[i];
             }
+            y[j] = yj;
         }
     }
 
