@@ -151,3 +151,32 @@ def test_cold_start_with_many_openings_equals_dense_lcp(dim, p_cold):
     assert dense.forces_unique(st["S"], st["f"])
     assert np.linalg.norm(fe - fd) <= 1e-8 * np.linalg.norm(fd)
     assert np.linalg.norm(c["nonaffine"] - st["V_na"]) <= 1e-8 * np.linalg.norm(st["V_na"])
+
+
+@pytest.mark.parametrize("dim, n, seed", [(2, 64, 7), (3, 128, 8)], ids=["2d", "3d"])
+def test_collision_response_equals_dense_solve(dim, n, seed):
+    """Each collision's linear response against the dense solve of N x = e_new on the network
+    it was computed on (every old contact kept, the new one added: docs/observables.md §2), at
+    the positions logged with it: Ω_v = x_new, Δf = −v_coll x, Ω_c = |Δf|²/f_coll², and
+    δσ = −γ·Δf/Ω. (The same solve starts the LCP, so this checks what the LCP is given too.)"""
+    sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=100.0, seed=seed, equilibration_strain=0.05)
+    sim.set_observe(response_every=1, fields_every=1)
+    sim.reset_log()
+    sim.run(0.03)
+    c = sim._sim.event_columns(take=False)
+    checked = 0
+    for j, f in enumerate(c["fields"]):
+        if f is None or c["singular"][j]:
+            continue
+        pairs = [tuple(p) for p in f["contacts"]]
+        at = pairs.index((c["i"][j], c["k"][j]))
+        S, _, _, gamma = dense.build_S(f["positions"], sim.radii, f["box_length"], f["offset"], f["contacts"])
+        x = np.linalg.solve(S @ S.T, np.eye(len(pairs))[at])
+        df = -c["v_coll"][j] * x
+        assert c["omega_v"][j] == pytest.approx(x[at], rel=1e-9)
+        np.testing.assert_allclose(f["delta_f"], df, rtol=1e-9, atol=1e-9 * np.abs(df).max())
+        assert c["omega_c"][j] == pytest.approx(float(df @ df) / df[at] ** 2, rel=1e-9)
+        volume = f["box_length"] ** dim
+        assert c["delta_sigma"][j] == pytest.approx(-float(gamma @ df) / volume, rel=1e-9, abs=1e-12 * np.abs(gamma @ np.abs(df)) / volume)
+        checked += 1
+    assert checked >= 10
