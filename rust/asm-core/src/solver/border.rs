@@ -96,6 +96,20 @@ pub(super) fn dense_cholesky_solve(l: &[f64], n: usize, b: &mut [f64]) {
     }
 }
 
+/// Solves every vector of `cols` in place with the factor of `p`, two to a pass over it
+/// (each column's arithmetic as alone).
+fn solve_all(p: &NMatrix, cols: &mut [Vec<f64>], counts: &mut SolveCounts) {
+    let m = p.dim();
+    for two in cols.chunks_mut(2) {
+        let mut b: Vec<f64> = two.iter().flatten().cloned().collect();
+        p.solve_columns_in_place(&mut b, two.len());
+        for (x, col) in two.iter_mut().zip(b.chunks_exact(m)) {
+            x.copy_from_slice(col);
+        }
+        counts.solves += two.len() as u64;
+    }
+}
+
 impl Border {
     pub(super) fn matches(&self, a: &NMatrix, stamp: u64) -> bool {
         self.stamp == stamp && self.active == a.active && self.pairs == a.pairs
@@ -127,19 +141,19 @@ impl Border {
         if nr + nw > BORDER_MAX {
             return b;
         }
+        let missing: Vec<usize> = b.removed.iter().cloned().filter(|&t| !b.columns.removed.iter().any(|x| x.0 == t)).collect();
+        let mut zs: Vec<Vec<f64>> = missing
+            .iter()
+            .map(|&t| {
+                let mut z = vec![0.0; p.dim()];
+                z[t] = 1.0;
+                z
+            })
+            .collect();
+        solve_all(p, &mut zs, counts);
+        b.columns.removed.extend(missing.into_iter().zip(zs));
         for &t in &b.removed {
-            let z = match b.columns.removed.iter().find(|x| x.0 == t) {
-                Some(x) => x.1.clone(),
-                None => {
-                    let mut z = vec![0.0; p.dim()];
-                    z[t] = 1.0;
-                    p.solve_in_place(&mut z);
-                    counts.solves += 1;
-                    b.columns.removed.push((t, z.clone()));
-                    z
-                }
-            };
-            b.zr.push(z);
+            b.zr.push(b.columns.removed.iter().find(|x| x.0 == t).unwrap().1.clone());
         }
         b.g = (0..nr * nr).map(|x| b.zr[x / nr][b.removed[x % nr]]).collect();
         // near a state of self-stress through a removed contact (G ~ 1/ρ) the elimination
@@ -175,21 +189,24 @@ impl Border {
                 }
             }
         }
-        for (w, row) in rows.into_iter().enumerate() {
-            let pair = a.pairs[b.new[w]];
-            let (full, mut y) = match b.columns.new.iter().find(|x| x.0 == pair) {
-                Some(x) => (x.1.clone(), x.2.clone()),
-                None => {
-                    let mut y = vec![0.0; p.dim()];
-                    for &(t, v) in &row {
-                        y[t] = v;
-                    }
-                    p.solve_in_place(&mut y);
-                    counts.solves += 1;
-                    b.columns.new.push((pair, row.clone(), y.clone()));
-                    (row, y)
+        let missing: Vec<usize> = (0..nw).filter(|&w| !b.columns.new.iter().any(|x| x.0 == a.pairs[b.new[w]])).collect();
+        let mut ys: Vec<Vec<f64>> = missing
+            .iter()
+            .map(|&w| {
+                let mut y = vec![0.0; p.dim()];
+                for &(t, v) in &rows[w] {
+                    y[t] = v;
                 }
-            };
+                y
+            })
+            .collect();
+        solve_all(p, &mut ys, counts);
+        for (w, y) in missing.into_iter().zip(ys) {
+            b.columns.new.push((a.pairs[b.new[w]], rows[w].clone(), y));
+        }
+        for w in 0..nw {
+            let pair = a.pairs[b.new[w]];
+            let (full, mut y) = b.columns.new.iter().find(|x| x.0 == pair).map(|x| (x.1.clone(), x.2.clone())).unwrap();
             // F^{-1} [B; 0] on the covered contacts: the couplings to removed ones taken out
             for (t, z) in b.removed.iter().zip(&b.zr) {
                 if let Some(&(_, v)) = full.iter().find(|e| e.0 == *t) {
