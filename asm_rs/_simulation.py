@@ -442,9 +442,8 @@ class Simulation:
         """What to compute at collisions from now on, each at every k-th collision (0: never):
         the linear response (``f_coll``, ``omega_v``, ``omega_c``, ``delta_sigma``; null in
         :meth:`events` when not computed), the state just before the collision, and the
-        response fields Δf, ΔV with the configuration. The response's solve is made at every
-        collision anyway (it starts the LCP's); what is built from it, and the rest, cost
-        nothing unrequested. Returns ``self``."""
+        response fields Δf, ΔV with the configuration. Unrequested ones cost nothing. Returns
+        ``self``."""
         for name, v in (("response_every", response_every), ("pre_state_every", pre_state_every),
                         ("fields_every", fields_every)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:

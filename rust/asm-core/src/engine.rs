@@ -19,7 +19,7 @@ use crate::null_space::{min_norm, null_basis, orthogonal_to, NullOps};
 use crate::observe::{rattlers, Fields, Observe, PreState};
 use crate::params::{Accuracy, Ensemble};
 use crate::record::Configuration;
-use crate::solver::{Factors, SolveCounts, Tol};
+use crate::solver::{Factors, NMatrix, SolveCounts, SolverPolicy, Tol};
 
 mod collision;
 mod event_location;
@@ -371,7 +371,7 @@ where
             }
         }
         let (f0, a0) = (vec![0.0; cand.len()], vec![true; cand.len()]);
-        sim.solve_lcp(cand, f0, a0, None)?;
+        sim.solve_lcp(cand, f0, a0)?;
         sim.settle()?;
         Ok(sim)
     }
@@ -823,7 +823,7 @@ where
         self.self_stress = None;
         let cand = self.net.clone();
         let f0 = self.fnet.iter().map(|f| f.max(0.0)).collect();
-        self.solve_lcp(cand, f0, self.mask.clone(), None)?;
+        self.solve_lcp(cand, f0, self.mask.clone())?;
         self.settle()
     }
 

@@ -242,6 +242,9 @@ pub struct NMatrix {
     factor_mask: Option<Vec<bool>>,
     /// Whether the factor is of the current values.
     current: bool,
+    /// The border of the latest factor for this matrix when it is solved aside
+    /// ([`Factors::solve_aside`]).
+    aside_border: Option<Border>,
 }
 
 impl NMatrix {
@@ -295,6 +298,7 @@ impl NMatrix {
             buffer: Mutex::new(MemBuffer::new(StackReq::empty())),
             factor_mask: None,
             current: false,
+            aside_border: None,
         }
     }
 
@@ -953,23 +957,6 @@ impl Factors {
         self.solve_exact(j, b);
     }
 
-    /// [`Factors::solve`] to a residual far below the usual ones, which says nothing of the
-    /// factor's staleness: its iterations do not count toward the restart rule.
-    pub fn solve_precise(&mut self, j: usize, b: &mut [f64], tol: Tol) {
-        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
-            let before = self.counts;
-            if self.pcg_latest(j, b, None, tol).is_some() {
-                // the border's set-up solves are the next solves' anyway
-                self.since_flops += self.setup_flops(before, self.entries[self.latest().unwrap()].m.iteration_flops());
-                return;
-            }
-            if self.refresh(j) && self.pcg_latest(j, b, None, tol).is_some() {
-                return;
-            }
-        }
-        self.solve_exact(j, b);
-    }
-
     /// PCG on matrix `j` with the latest factor (bordered): the iterations, or `None` (and
     /// `b` unchanged) when there is no factor or PCG does not converge.
     fn pcg_latest(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) -> Option<usize> {
@@ -1069,6 +1056,33 @@ impl Factors {
     fn setup_flops(&self, before: SolveCounts, iteration: f64) -> f64 {
         let setup = (self.counts.solves - before.solves) - (self.counts.pcg_iterations - before.pcg_iterations);
         setup as f64 * iteration
+    }
+
+    /// Solves in place with a matrix `a` kept outside the cache (assembled by the caller), by
+    /// the policy, without changing which factors are kept or when they are refreshed: the
+    /// trajectory does not depend on whether this solve was made.
+    pub fn solve_aside(&mut self, a: &mut NMatrix, b: &mut [f64], tol: Tol) {
+        if self.policy == SolverPolicy::Pcg && !a.is_factored() {
+            if let Some(k) = self.latest() {
+                let p = &self.entries[k].m;
+                let map = index_map(a.pairs(), p.pairs());
+                // its own border, so that the next solves set theirs up as they would without;
+                // a first one starts from a copy of the latest border's solves with this
+                // factor (the contacts new since it, at these positions), which it only reads
+                let mut border = a.aside_border.take().or_else(|| self.border.clone());
+                let ok = pcg(a, p, self.entries[k].stamp, &map, &mut border, &mut [b], &[None], tol, &mut self.counts)[0].is_some();
+                a.aside_border = border;
+                if ok {
+                    return;
+                }
+            }
+        }
+        if !a.is_factored() {
+            self.counts.symbolic += a.factorize() as u64;
+            self.counts.numeric += 1;
+        }
+        a.solve_in_place(b);
+        self.counts.solves += 1;
     }
 
     /// The matrix of pattern `pairs` whose factor was computed with contacts `mask` active,

@@ -1,33 +1,50 @@
 //! Events: openings and collisions resolved one at a time, the collision's linear response
-//! solved first (it also starts the LCP), and the state settled on its new network.
+//! solved aside, and the state settled on its new network.
 use super::*;
 
 impl<const D: usize> Simulation<D>
 where
     Dim<D>: BroadPhase,
 {
-    /// $N^{-1} b$ for all the contacts `pairs` at the geometry `geo`, by iterative refinement
-    /// on $N + \rho I$ until the residual stops decreasing. Along a null direction of $N$ (the
-    /// new contact closes a state of self-stress) the response is large, of order $1/\rho$, not
-    /// infinite. The matrix is the one the LCP at this state solves with first.
+    /// $N^{-1} b$ for all the contacts `pairs` at the geometry `geo` (on a matrix of its own,
+    /// so that the trajectory does not depend on whether it is computed), by iterative
+    /// refinement on $N + \rho I$ until the residual stops decreasing. Along a null direction
+    /// of $N$ (the new contact closes a state of self-stress) the response is large, of order
+    /// $1/\rho$, not infinite.
     pub(super) fn solve_refined(&mut self, pairs: &[(u32, u32)], geo: &Geometry, b: &[f64]) -> Vec<f64> {
         let m = b.len();
-        let j = self.factor(pairs, &vec![true; m], geo, self.epoch);
+        let all = vec![true; m];
+        // a direct policy's factor depends on the matrix alone, so the LCP that follows may
+        // share it; an iterative policy's state depends on its history, so it solves aside
+        let (mut aside, j) = if self.lin.policy() == SolverPolicy::Pcg {
+            let mut a = NMatrix::new(pairs, self.pos.len());
+            a.assemble(&geo.normals, D, &all, PROX_SHIFT);
+            (Some(a), usize::MAX)
+        } else {
+            (None, self.factor(pairs, &all, geo, self.epoch))
+        };
         // each correction is needed to the residual the loop below stops at
         let tol = Tol::or_abs(1e-16);
+        let solve = |lin: &mut Factors, aside: &mut Option<NMatrix>, x: &mut [f64]| match aside {
+            Some(a) => lin.solve_aside(a, x, tol),
+            None => lin.solve(j, x, tol),
+        };
         let mut x = b.to_vec();
-        self.lin.solve_precise(j, &mut x, tol);
+        solve(&mut self.lin, &mut aside, &mut x);
         let mut r = vec![0.0; m];
         let mut last = f64::INFINITY;
         for _ in 0..MAX_PROX {
-            self.lin.mul(j, &x, &mut r);
+            match &aside {
+                Some(a) => a.mul(&x, &mut r),
+                None => self.lin.mul(j, &x, &mut r),
+            }
             r.iter_mut().zip(b).for_each(|(r, b)| *r = b - *r);
             let res = r.iter().fold(0.0f64, |a, v| a.max(v.abs()));
             if res <= 1e-15 || res > 0.5 * last {
                 break;
             }
             last = res;
-            self.lin.solve_precise(j, &mut r, tol);
+            solve(&mut self.lin, &mut aside, &mut r);
             x.iter_mut().zip(&r).for_each(|(x, d)| *x += d);
         }
         x
@@ -70,7 +87,7 @@ where
                 f0[c] = 0.0;
                 a0[c] = false;
             }
-            let mut dropped = self.solve_lcp(before.clone(), f0, a0, None)?;
+            let mut dropped = self.solve_lcp(before.clone(), f0, a0)?;
             for &c in opening.iter().filter(|&&c| self.mask[c]) {
                 if let Err(at) = self.held.binary_search(&before[c]) {
                     self.held.insert(at, before[c]);
@@ -148,27 +165,16 @@ where
         let want_fields = Observe::due(self.observe.fields_every, index);
         let (mut f_coll, mut omega_v, mut omega_c, mut delta_sigma) = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
         let mut fields = None;
-        // the linear response on the network with every old contact kept (docs/observables.md
-        // §2), x = N⁻¹ e_new, is solved at every collision, measured or not: it is also the
-        // LCP's first solve, whose right-hand side is that of the new contact up to the old
-        // contacts' residual, so the LCP starts from f0 + u_new x
-        let geo = self.geometry(&self.pos, self.bx, &cand);
-        let mut e = vec![0.0; cand.len()];
-        e[at] = 1.0;
-        let x = self.solve_refined(&cand, &geo, &e);
-        let singular = PROX_SHIFT * x[at] > SINGULAR_RESPONSE;
-        let guess = (!singular).then(|| {
-            let j = self.factor(&cand, &all, &geo, self.epoch);
-            let mut nf = vec![0.0; cand.len()];
-            self.lin.mul(j, &f0, &mut nf);
-            let kc = if matches!(self.ensemble, Ensemble::Pressure { .. }) { self.kappa } else { 0.0 };
-            let u = -geo.gamma[at] - kc * geo.r[at] - nf[at];
-            f0.iter().zip(&x).map(|(f, x)| f + u * x).collect::<Vec<f64>>()
-        });
-        let measured = Observe::due(self.observe.response_every, index) || want_fields;
-        if measured {
+        let mut singular = false;
+        if Observe::due(self.observe.response_every, index) || want_fields {
+            // linear response on the network with every old contact kept (docs/observables.md §2)
+            let geo = self.geometry(&self.pos, self.bx, &cand);
+            let mut e = vec![0.0; cand.len()];
+            e[at] = 1.0;
+            let x = self.solve_refined(&cand, &geo, &e);
             self.stats.responses += 1;
             omega_v = x[at];
+            singular = PROX_SHIFT * omega_v > SINGULAR_RESPONSE;
             let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
             f_coll = df[at];
             omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
@@ -191,7 +197,7 @@ where
             }
         }
         // the real post-collision state
-        self.solve_lcp(cand, f0, all, guess.map(|g| (geo, g)))?;
+        self.solve_lcp(cand, f0, all)?;
         if !self.is_contact((i, k)) {
             self.settle()?;
             return Ok(false);
@@ -203,8 +209,6 @@ where
             .collect();
         self.settle()?;
         self.stats.collisions += 1;
-        // (a singular response is flagged where it is measured)
-        let singular = singular && measured;
         self.stats.singular_responses += singular as u64;
         self.stats.openings += opened.len() as u64;
         self.n_events += 1;

@@ -164,12 +164,11 @@ where
     /// loops, states of self-stress) needs no special case. Warm-started from the feasible
     /// forces `f` (≥ 0) on the candidates marked `active`; on return they hold the solution.
     /// Returns κ.
-    /// `guess`: predicted forces for the first solve (on every candidate), if there are any.
-    pub(super) fn lawson_hanson(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool], guess: Option<&[f64]>) -> Result<f64> {
+    pub(super) fn lawson_hanson(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool]) -> Result<f64> {
         let mut centre = f.to_vec();
         let mut kc = self.kappa;
-        for n in 0..MAX_PROX {
-            let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc, guess.filter(|_| n == 0))?;
+        for _ in 0..MAX_PROX {
+            let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc)?;
             let j = self.factor(cand, active, geo, self.epoch);
             if self.prox_converged(j, geo, active, f, kappa, self.acc.solver_tol) {
                 self.pin_self_stress(j, geo, active, f);
@@ -182,9 +181,8 @@ where
     }
 
     /// Lawson–Hanson on one proximal subproblem (centre `c`, κ `kc`); every iteration reuses
-    /// the symbolic factor of `cand`. The first solve starts from `guess`, if given.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn lawson_hanson_prox(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool], c: &[f64], kc: f64, guess: Option<&[f64]>) -> Result<f64> {
+    /// the symbolic factor of `cand`.
+    pub(super) fn lawson_hanson_prox(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool], c: &[f64], kc: f64) -> Result<f64> {
         let volume = self.volume();
         let epoch = self.epoch;
         let m = cand.len();
@@ -206,7 +204,7 @@ where
         for bulk in 0.. {
             iter += 1;
             let j = self.factor(cand, active, geo, epoch);
-            let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc, self.acc.solver_tol, guess.filter(|_| bulk == 0));
+            let (z, kappa) = self.prox_step(j, geo, active, volume, c, kc, self.acc.solver_tol, None);
             self.stats.prox_steps += 1;
             let vna = self.vna_of(cand, &geo.normals, &z);
             let flip: Vec<usize> = (0..m)
@@ -292,19 +290,14 @@ where
 
     /// Solves the LCP over the candidate pairs `cand` (sorted; they become the pattern of N),
     /// warm-started from the feasible forces `f0` (≥ 0) on the candidates marked in `active0`,
-    /// and makes the result the current state; its first solve starts from `guess`, if given
-    /// (predicted forces at the geometry `geo` of the candidates, which it computes without
-    /// one). Returns the candidates that did not end active.
-    pub(super) fn solve_lcp(&mut self, cand: Vec<(u32, u32)>, f0: Vec<f64>, active0: Vec<bool>, guess: Option<(Geometry, Vec<f64>)>) -> Result<Vec<usize>> {
-        let (geo, guess) = match guess {
-            Some((geo, g)) => (geo, Some(g)),
-            None => (self.geometry(&self.pos, self.bx, &cand), None),
-        };
+    /// and makes the result the current state. Returns the candidates that did not end active.
+    pub(super) fn solve_lcp(&mut self, cand: Vec<(u32, u32)>, f0: Vec<f64>, active0: Vec<bool>) -> Result<Vec<usize>> {
+        let geo = self.geometry(&self.pos, self.bx, &cand);
         let m = cand.len();
         let mut f = f0;
         let mut active = active0;
         let was_active = active.clone();
-        let kappa = self.lawson_hanson(&cand, &geo, &mut f, &mut active, guess.as_deref())?;
+        let kappa = self.lawson_hanson(&cand, &geo, &mut f, &mut active)?;
         self.net = cand;
         self.mask = active;
         self.ngeo = geo;
