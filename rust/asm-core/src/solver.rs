@@ -502,6 +502,23 @@ impl NMatrix {
         );
     }
 
+    /// [`NMatrix::solve_in_place`] of every vector of `cols`, two to a pass over the factor
+    /// (each column's arithmetic as alone).
+    pub fn solve_each(&self, cols: &mut [&mut [f64]]) {
+        let m = self.pairs.len();
+        for two in cols.chunks_mut(2) {
+            if let [one] = two {
+                self.solve_in_place(one);
+                continue;
+            }
+            let mut b: Vec<f64> = two.iter().flat_map(|c| c.iter().cloned()).collect();
+            self.solve_columns_in_place(&mut b, two.len());
+            for (x, col) in two.iter_mut().zip(b.chunks_exact(m)) {
+                x.copy_from_slice(col);
+            }
+        }
+    }
+
     /// $y = N x$ with the current values, without the shift (masked contacts: $y_c = x_c$).
     pub fn mul(&self, x: &[f64], y: &mut [f64]) {
         y.iter_mut().for_each(|v| *v = 0.0);
@@ -1091,18 +1108,11 @@ impl Factors {
         self.entries.iter().position(|e| e.m.pairs() == pairs && e.m.factor_mask.as_deref() == Some(mask))
     }
 
-    /// Solves with the factor that matrix `j` holds, whatever positions it was computed at
-    /// (an approximate inverse, for Newton iterations).
-    pub fn solve_stale(&mut self, j: usize, b: &mut [f64]) {
-        self.entries[j].m.solve_in_place(b);
-        self.counts.solves += 1;
-    }
-
-    /// [`Factors::solve_stale`] for two right-hand sides, column-major in `b`, in one pass
-    /// over the factor.
-    pub fn solve_stale_pair(&mut self, j: usize, b: &mut [f64]) {
-        self.entries[j].m.solve_columns_in_place(b, 2);
-        self.counts.solves += 2;
+    /// Solves each of `cols` with the factor that matrix `j` holds, whatever positions it was
+    /// computed at (an approximate inverse, for Newton iterations), two to a pass over it.
+    pub fn solve_stale(&mut self, j: usize, cols: &mut [&mut [f64]]) {
+        self.entries[j].m.solve_each(cols);
+        self.counts.solves += cols.len() as u64;
     }
 
     /// The contacts of matrix `j`.
@@ -1145,12 +1155,8 @@ impl Factors {
             if !self.entries[j].m.is_factored() {
                 self.factorize(j);
             }
-            let m = b.len();
-            let mut both = [&b[..], &w[..]].concat();
-            self.entries[j].m.solve_columns_in_place(&mut both, 2);
+            self.entries[j].m.solve_each(&mut [b, &mut w]);
             self.counts.solves += 2;
-            b.copy_from_slice(&both[..m]);
-            w.copy_from_slice(&both[m..]);
         }
         self.entries[j].w = w.clone();
         self.entries[j].w_current = true;

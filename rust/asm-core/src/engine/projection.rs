@@ -41,29 +41,21 @@ where
                     self.factor(net, mask, &geo, self.epoch)
                 }
             };
-            let rm = masked(&geo.r, 1.0);
-            let mut w = rm.clone();
-            match (stale, dilates) {
-                (true, true) => {
-                    // λ and w in one pass over the factor
-                    let m = lam.len();
-                    let mut both = lam;
-                    both.extend_from_slice(&w);
-                    self.lin.solve_stale_pair(j, &mut both);
-                    w.copy_from_slice(&both[m..]);
-                    both.truncate(m);
-                    lam = both;
-                }
-                (true, false) => self.lin.solve_stale(j, &mut lam),
+            let mut w = dilates.then(|| masked(&geo.r, 1.0));
+            match (stale, w.as_deref_mut()) {
+                // λ and w in one pass over the factor
+                (true, Some(w)) => self.lin.solve_stale(j, &mut [&mut lam, w]),
+                (true, None) => self.lin.solve_stale(j, &mut [&mut lam]),
                 (false, _) => self.lin.solve(j, &mut lam, Tol::or_abs(0.1 * tol)),
             }
-            if dilates {
+            if let Some(mut w) = w {
                 // Sherman–Morrison for the rank-one term r rᵀ/c; w = N⁻¹r enters the step as
                 // λ's part along it, so a relative error ε of w errs the step by ε|λ| (the gaps
                 // decide when the iteration stops)
                 if !stale {
                     self.lin.solve(j, &mut w, Tol { rel: PROJECTION_W_TOL, abs: 0.0 });
                 }
+                let rm = masked(&geo.r, 1.0);
                 let dot = |a: &[f64]| -> f64 { (0..net.len()).filter(|&c| mask[c]).map(|c| geo.r[c] * a[c]).sum() };
                 let c = dot(&rm);
                 let coef = dot(&lam) / (c + dot(&w));

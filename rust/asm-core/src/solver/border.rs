@@ -96,18 +96,10 @@ pub(super) fn dense_cholesky_solve(l: &[f64], n: usize, b: &mut [f64]) {
     }
 }
 
-/// Solves every vector of `cols` in place with the factor of `p`, two to a pass over it
-/// (each column's arithmetic as alone).
+/// Solves every vector of `cols` in place with the factor of `p` (see [`NMatrix::solve_each`]).
 fn solve_all(p: &NMatrix, cols: &mut [Vec<f64>], counts: &mut SolveCounts) {
-    let m = p.dim();
-    for two in cols.chunks_mut(2) {
-        let mut b: Vec<f64> = two.iter().flatten().cloned().collect();
-        p.solve_columns_in_place(&mut b, two.len());
-        for (x, col) in two.iter_mut().zip(b.chunks_exact(m)) {
-            x.copy_from_slice(col);
-        }
-        counts.solves += two.len() as u64;
-    }
+    p.solve_each(&mut cols.iter_mut().map(|c| c.as_mut_slice()).collect::<Vec<_>>());
+    counts.solves += cols.len() as u64;
 }
 
 impl Border {
