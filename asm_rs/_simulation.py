@@ -27,6 +27,10 @@ Progress = bool | Callable[[PrepareProgress], None]
 
 
 Solver = Literal["refactor", "reuse", "pcg"]
+#: exact events, or fixed strain steps of hard contacts (one LCP a step)
+Integrator = Literal["events", "steps"]
+#: exact hard contacts, or harmonic soft ones of a stiffness (the Durian bubble model)
+Model = Literal["hard", "soft"]
 
 
 Preset = Literal["exact", "balanced", "fast"]
@@ -39,12 +43,29 @@ def accuracy_preset(name: Preset) -> Accuracy:
     return Accuracy(**_asm_rs.accuracy_preset(name))  # type: ignore[typeddict-item]
 
 
-def _accuracy(accuracy: Accuracy | Preset | None, solver: Solver | None) -> dict[str, object]:
+def _accuracy(accuracy: Accuracy | Preset | None, solver: Solver | None,
+              integrator: Integrator | None = None) -> dict[str, object]:
     base = accuracy_preset(accuracy) if isinstance(accuracy, str) else accuracy
     acc: dict[str, object] = dict(base or {})
     if solver is not None:
         acc["solver"] = solver
+    if integrator is not None:
+        acc["integrator"] = integrator
     return acc
+
+
+def _check_model(model: object, stiffness: object) -> float | None:
+    """The stiffness of a valid (model, stiffness) pair: None for "hard"."""
+    if model not in ("hard", "soft"):
+        raise InputError(f'invalid model = {model!r}: allowed is "hard" or "soft"')
+    if model == "hard":
+        if stiffness is not None:
+            raise InputError(f'invalid stiffness = {stiffness!r}: allowed is None with model="hard"')
+        return None
+    k = _finite_number(stiffness, "stiffness") if stiffness is not None else math.nan
+    if not k > 0:
+        raise InputError(f'invalid stiffness = {stiffness!r}: allowed is a finite number > 0 with model="soft"')
+    return k
 
 
 class Accuracy(TypedDict, total=False):
@@ -59,6 +80,8 @@ class Accuracy(TypedDict, total=False):
     skin: float
     solver_tol: float
     solver: Solver
+    integrator: Integrator
+    step: float
 
 
 def _reporter(progress: object) -> Callable[[PrepareProgress], None] | None:
@@ -120,6 +143,9 @@ class Simulation:
         max_compression_rate: float = 0.1,
         accuracy: Accuracy | Preset | None = None,
         solver: Solver | None = None,
+        integrator: Integrator | None = None,
+        model: Model = "hard",
+        stiffness: float | None = None,
     ) -> Simulation:
         """An explicit configuration: ``positions`` (N, D) float64 with D = 2 or 3, ``radii``
         (N,), a periodic box of side ``box_length`` with Lees–Edwards offset (the image one box
@@ -127,7 +153,15 @@ class Simulation:
         ``ensemble="pressure"`` needs ``pressure`` (the target p*). ``accuracy`` is a
         dict of knobs or a preset name (:func:`accuracy_preset`). ``solver`` (or
         ``accuracy["solver"]``) picks how the solves with N are done: ``"pcg"`` (default),
-        ``"reuse"`` or ``"refactor"`` (see the README)."""
+        ``"reuse"`` or ``"refactor"`` (see the README).
+
+        ``integrator="steps"`` (or ``accuracy["integrator"]``) integrates by fixed strain
+        steps ``accuracy["step"]`` of hard contacts, one LCP a step, instead of exact events;
+        ``model="soft"`` with ``stiffness=k`` replaces the hard contacts by harmonic ones
+        (force k·overlap), started from this state's overlaps (none: unloaded). Neither
+        locates collisions, so neither has per-collision observables (README, "Three
+        methods")."""
+        k = _check_model(model, stiffness)
         pos = _float_array(positions, "positions", 2)
         if pos.shape[1] not in (2, 3):
             raise InputError(f"invalid positions shape = {pos.shape}: allowed is (N, 2) or (N, 3)")
@@ -140,9 +174,13 @@ class Simulation:
         off = _finite_number(lees_edwards_offset, "lees_edwards_offset")
         p = None if pressure is None else _finite_number(pressure, "pressure")
         rate = _finite_number(max_compression_rate, "max_compression_rate")
-        return cls(
-            _asm_rs._Simulation.from_state(pos, rad, box, off, ensemble, p, rate, _accuracy(accuracy, solver))
+        sim = cls(
+            _asm_rs._Simulation.from_state(pos, rad, box, off, ensemble, p, rate,
+                                           _accuracy(accuracy, solver, integrator))
         )
+        if k is not None:
+            sim._sim.set_model("soft", k)
+        return sim
 
     @classmethod
     def prepare(
@@ -160,6 +198,9 @@ class Simulation:
         start: Start = "compression",
         accuracy: Accuracy | Preset | None = None,
         solver: Solver | None = None,
+        integrator: Integrator | None = None,
+        model: Model = "hard",
+        stiffness: float | None = None,
         progress: Progress = False,
     ) -> Simulation:
         """A sheared steady state prepared from a seeded random start (a packing without
@@ -181,14 +222,21 @@ class Simulation:
         ``progress=True`` draws a bar on stderr (stage, p or φ against the target, time
         left while equilibrating); a callable instead gets a :class:`PrepareProgress` after
         every chunk of 0.01 strain. Ctrl-C stops the preparation within a step (or 1000
-        FIRE iterations of the start) and raises ``KeyboardInterrupt``."""
+        FIRE iterations of the start) and raises ``KeyboardInterrupt``.
+
+        ``integrator`` and ``model``/``stiffness`` as in :meth:`from_state`: the compression
+        and the equilibration then run by that method from the random start's exact state."""
         _reporter(progress)  # a bad progress fails before the work, not after
+        k = _check_model(model, stiffness)
         sim, prep = cls._start(dim=dim, n=n, pressure=pressure, phi=phi, sizes=sizes, size_ratio=size_ratio,
                                seed=seed, max_compression_rate=max_compression_rate,
-                               equilibration_strain=equilibration_strain, start=start, accuracy=accuracy,
-                               solver=solver)
+                               equilibration_strain=equilibration_strain, start=start,
+                               accuracy=_accuracy(accuracy, solver, integrator),  # type: ignore[arg-type]
+                               solver=None)
+        if k is not None:
+            sim._sim.set_model("soft", k)
         sim._finish(prep, progress)
-        return sim.set_observe()
+        return sim.set_observe() if sim.exact_events else sim
 
     @classmethod
     def _start(
@@ -459,6 +507,48 @@ class Simulation:
             raise InputError(f"invalid strain = {target!r}: below the current strain {self.strain!r}; "
                              "allowed is a strain >= the current one (run_to does not go back)")
         self._sim.run_to(target)
+        return self
+
+    @property
+    def model(self) -> Model:
+        """"hard" or "soft"."""
+        return self._sim.model()[0]  # type: ignore[return-value]
+
+    @property
+    def stiffness(self) -> float | None:
+        """k of a soft model, else None."""
+        return self._sim.model()[1]
+
+    @property
+    def integrator(self) -> Integrator:
+        """"events" or "steps" (a soft model steps whatever this says)."""
+        return cast(Integrator, self.accuracy["integrator"])
+
+    @property
+    def exact_events(self) -> bool:
+        """Whether collisions are located one by one (hard contacts, ``"events"``): only then
+        are there per-collision observables."""
+        return self.model == "hard" and self.integrator == "events"
+
+    @property
+    def max_overlap(self) -> float:
+        """The largest overlap of a contact, −min(gap, 0), in length units (0 for exact
+        events up to the projection tolerance)."""
+        g = self.contact_gaps
+        return float(max(0.0, -g.min())) if g.size else 0.0
+
+    @property
+    def mean_overlap(self) -> float:
+        """The mean of −min(gap, 0) over the contacts."""
+        g = self.contact_gaps
+        return float(np.maximum(-g, 0.0).mean()) if g.size else 0.0
+
+    def to_exact(self) -> Simulation:
+        """Hands the state over to exact events: its touching and overlapping pairs are
+        projected onto touching and the exact LCP solved over them; model "hard",
+        integrator "events" and the response at every collision from then on. Returns
+        ``self``."""
+        self._sim.to_exact()
         return self
 
     def rattlers(self) -> npt.NDArray[np.bool_]:

@@ -337,6 +337,8 @@ class _Run:
                 "vna2": [float(np.sum(s.nonaffine_velocities**2))],
                 "n_contacts": pa.array([len(contacts)], pa.int64()),
                 "n_events": pa.array([s.n_events], pa.int64()),
+                "max_overlap": [s.max_overlap],
+                "mean_overlap": [s.mean_overlap],
             })
         )
 
@@ -484,7 +486,11 @@ def _prepare(scene: Scene, out: Path, status: Any, progress: bool, resume: bool)
         save(prep)
         raise
     path.unlink(missing_ok=True)
-    return sim.set_observe()
+    if scene.exact_events and not sim.exact_events:
+        # prepared by fixed steps (prepare.equilibration_integrator): the hand-over
+        sim.to_exact()
+        sim.reset_log()
+    return sim.set_observe() if sim.exact_events else sim
 
 
 def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: Any, progress: bool = False) -> None:
@@ -528,7 +534,10 @@ def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: An
 
 def _start_random(scene: Scene) -> tuple[Simulation, _Preparation]:
     s, e = scene.system, scene.ensemble
-    return Simulation._start(
+    acc = dict(vars(scene.accuracy))
+    if scene.prepare.equilibration_integrator == "steps":
+        acc["integrator"] = "steps"
+    sim, prep = Simulation._start(
         dim=s.dim,
         n=s.n,
         pressure=e.pressure if e.kind == "pressure" else None,
@@ -539,9 +548,12 @@ def _start_random(scene: Scene) -> tuple[Simulation, _Preparation]:
         max_compression_rate=e.max_compression_rate,
         equilibration_strain=scene.prepare.equilibration_strain,
         start=scene.prepare.start,
-        accuracy=dict(vars(scene.accuracy)),  # type: ignore[arg-type]
+        accuracy=acc,  # type: ignore[arg-type]
         solver=None,
     )
+    if s.model == "soft":
+        sim._sim.set_model("soft", s.stiffness)
+    return sim, prep
 
 
 def _start_from(scene: Scene, src: Path) -> tuple[Simulation, _Preparation]:
@@ -560,8 +572,9 @@ def _start_from(scene: Scene, src: Path) -> tuple[Simulation, _Preparation]:
     sim, _ = _load_checkpoint(src)
     state = sim.save_state()
     acc = vars(scene.accuracy)
-    state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol", "trajectory_tol")]
+    state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol", "trajectory_tol", "step")]
     state["solver"] = acc["solver"]
+    state["integrator"] = acc["integrator"]
     sim = Simulation.restore(state)
     sim.set_observe(response_every=0)
     prep = sim._start_from(pressure=e.pressure, max_compression_rate=e.max_compression_rate,

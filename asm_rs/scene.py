@@ -76,9 +76,13 @@ class System:
     #: diameter ratio large/small (bidisperse) or largest/smallest (polydisperse)
     size_ratio: float = 1.4
     seed: int = 1
+    #: exact hard contacts, or harmonic soft ones (force ``stiffness`` × overlap)
+    model: Literal["hard", "soft"] = "hard"
+    stiffness: float | None = None
 
     _checks = {
         "n": (lambda v: v >= 2, "an integer >= 2"),
+        "stiffness": (_positive, "a finite number > 0"),
         "size_ratio": (lambda v: v >= 1, "a number >= 1"),
         "seed": (lambda v: 0 <= v < 2**64, "an integer in [0, 2**64)"),
     }
@@ -121,6 +125,10 @@ class Prepare:
     #: instead of hours; another state, so the
     #: equilibration approaches the steady state from another side)
     start: Literal["compression", "near_jamming"] = "compression"
+    #: the compression and the equilibration by fixed strain steps (``accuracy.step``) of
+    #: hard contacts instead of exact events, then the hand-over to exact events (a
+    #: projection onto touching and the exact LCP): much cheaper near jamming
+    equilibration_integrator: Literal["events", "steps"] = "events"
 
     _checks = {
         "equilibration_strain": (_nonneg, "a finite number >= 0"),
@@ -170,9 +178,14 @@ class AccuracySpec:
     skin: float = 0.3
     solver_tol: float = 1e-14
     solver: Literal["refactor", "reuse", "pcg"] = "pcg"
+    #: exact events, or fixed strain steps of hard contacts (one LCP each)
+    integrator: Literal["events", "steps"] = "events"
+    #: the fixed strain step (``integrator = "steps"``; the largest step of a soft model)
+    step: float = 1e-4
 
     _checks = {
         "max_step": (_positive, "a finite number > 0"),
+        "step": (_positive, "a finite number > 0"),
         "trajectory_tol": (lambda v: 0 < v <= 0.1, "a number in (0, 0.1]"),
         "max_displacement": (_positive, "a finite number > 0"),
         "event_tol": (lambda v: 0 < v <= 1e-3, "a number in (0, 1e-3]"),
@@ -292,12 +305,38 @@ class Scene:
                 f"invalid scene.ensemble = pressure {e.pressure!r}, phi {e.phi!r}: allowed with "
                 'kind = "volume" is a phi and no pressure'
             )
+        s = self.system
+        if (s.model == "soft") != (s.stiffness is not None):
+            raise InputError(
+                f"invalid scene.system.stiffness = {s.stiffness!r}: allowed is a finite number > 0 "
+                'with model = "soft", and none with model = "hard"'
+            )
         a = self.accuracy
+        if not self.exact_events:
+            why = (f'model = "{s.model}"' if s.model == "soft" else 'integrator = "steps"')
+            o = self.observables
+            for name in ("collisions", "openings", "response_fields"):
+                if getattr(o, name) is not None:
+                    raise InputError(
+                        f"invalid scene.observables.{name} with {why}: allowed are timeseries, "
+                        "snapshots and velocity_correlation; only exact events (model \"hard\", "
+                        "integrator \"events\") locate collisions and openings and have their response"
+                    )
+            if self.prepare.equilibration_collisions is not None:
+                raise InputError(
+                    f"invalid scene.prepare.equilibration_collisions with {why}: allowed is "
+                    "equilibration_strain; the method counts no collisions"
+                )
         if a.projection_tol > a.event_tol:
             raise InputError(
                 f"invalid scene.accuracy.projection_tol = {a.projection_tol!r}: allowed is a number in "
                 f"(0, event_tol = {a.event_tol!r}]"
             )
+
+    @property
+    def exact_events(self) -> bool:
+        """Whether the scene runs exact events (hard contacts, ``integrator = "events"``)."""
+        return self.system.model == "hard" and self.accuracy.integrator == "events"
 
     # ------------------------------------------------------------------ construction
 

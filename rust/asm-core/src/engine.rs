@@ -8,8 +8,9 @@
 //! force zero-crossing of a contact, or the accuracy bound (`engine/event_location.rs`);
 //! events are resolved one at a time (`engine/collision.rs`) with the LCP
 //! $f = \arg\min_{f \ge 0} \tfrac12 f^\top N f + f^\top (\gamma + \kappa r)$
-//! (`engine/lcp.rs`). This file holds the state, its construction, checkpoints and
-//! observables.
+//! (`engine/lcp.rs`). The two cheaper methods, fixed steps of hard contacts and soft
+//! contacts, use the same geometry, neighbour list and LCP (`engine/fixed_steps.rs`). This
+//! file holds the state, its construction, checkpoints and observables.
 
 use nalgebra::SVector;
 
@@ -17,12 +18,13 @@ use crate::broadphase::{min_image, BroadPhase, Dim, LeBox};
 use crate::error::{AsmError, Result};
 use crate::null_space::{min_norm, null_basis, orthogonal_to, NullOps};
 use crate::observe::{rattlers, Fields, Observe, PreState};
-use crate::params::{Accuracy, Ensemble};
+use crate::params::{Accuracy, Ensemble, Integrator, Model};
 use crate::record::Configuration;
 use crate::solver::{Factors, NMatrix, SolveCounts, SolverPolicy, Tol};
 
 mod collision;
 mod event_location;
+mod fixed_steps;
 mod lcp;
 mod projection;
 mod stepper;
@@ -259,6 +261,7 @@ pub struct Simulation<const D: usize> {
     strain: f64,
     ensemble: Ensemble,
     acc: Accuracy,
+    model: Model,
     mean_diameter: f64,
     /// Pattern of N: the contacts at the last collision; pairs that opened since are masked.
     net: Vec<(u32, u32)>,
@@ -318,6 +321,8 @@ pub struct SavedState {
     pub ensemble: Ensemble,
     /// Accuracy knobs.
     pub accuracy: Accuracy,
+    /// The contact law.
+    pub model: Model,
     /// Observables.
     pub observe: Observe,
     /// Pattern of N (pairs), with its active mask and forces.
@@ -509,6 +514,7 @@ where
             strain: 0.0,
             ensemble,
             acc: accuracy,
+            model: Model::Hard,
             mean_diameter,
             net: Vec::new(),
             mask: Vec::new(),
@@ -535,7 +541,7 @@ where
             events: Vec::new(),
             n_events: 0,
             n_collisions: 0,
-            observe: Observe::default(),
+            observe: if accuracy.integrator == Integrator::Events { Observe::default() } else { Observe::NONE },
             stats: Stats::default(),
             interrupt: None,
         };
@@ -663,9 +669,27 @@ where
     pub fn observe(&self) -> Observe {
         self.observe
     }
-    /// Sets what is measured at collisions from now on.
-    pub fn set_observe(&mut self, observe: Observe) {
+    /// Sets what is measured at collisions from now on. Only exact events have collisions to
+    /// measure: fixed steps and soft contacts take [`Observe::NONE`] alone.
+    pub fn set_observe(&mut self, observe: Observe) -> Result<()> {
+        if !self.exact_events() && observe != Observe::NONE {
+            return Err(AsmError::invalid(
+                "observe",
+                format!("{observe:?}"),
+                &format!(
+                    "nothing per collision with integrator {:?} and model {:?}: only exact events \
+                     (integrator \"events\", model \"hard\") locate collisions and have their response",
+                    self.acc.integrator.name(),
+                    self.model.name()
+                ),
+            ));
+        }
         self.observe = observe;
+        Ok(())
+    }
+    /// The contact law.
+    pub fn model(&self) -> Model {
+        self.model
     }
     /// Rattler flags of the particles for the current contacts (docs/observables.md §1).
     pub fn rattlers(&self) -> Vec<bool> {
@@ -706,6 +730,7 @@ where
             strain: self.strain,
             ensemble: self.ensemble,
             accuracy: self.acc,
+            model: self.model,
             observe: self.observe,
             net: self.net.clone(),
             mask: self.mask.clone(),
@@ -733,6 +758,8 @@ where
         let pos: Vec<[f64; D]> = s.positions.chunks_exact(D).map(|c| c.try_into().unwrap()).collect();
         // a contact-free construction, then the saved network and forces put back as they were
         let mut sim = Self::from_state_unsolved(pos, s.radii, s.box_length, s.offset, s.ensemble, s.accuracy)?;
+        s.model.validate()?;
+        sim.model = s.model;
         sim.strain = s.strain;
         sim.observe = s.observe;
         sim.ngeo = sim.geometry(&sim.pos, sim.bx, &s.net);
@@ -757,6 +784,17 @@ where
     /// neighbour list due for a rebuild. A run that canonicalises at the same strains as a
     /// run restored from its checkpoints follows the same trajectory bit for bit.
     pub fn canonicalize(&mut self) -> Result<()> {
+        if !self.exact_events() {
+            // the saved state is the method's whole state: forces (and, soft, the positions'
+            // overlaps) as they are, caches emptied
+            self.lin.clear();
+            self.self_stress = None;
+            self.nlist.valid = false;
+            if let Model::Soft { stiffness } = self.model {
+                self.soft_forces(stiffness);
+            }
+            return Ok(());
+        }
         self.epoch += 1;
         self.self_stress = None;
         let (net, mask) = (self.net.clone(), self.mask.clone());
@@ -821,6 +859,10 @@ where
         ensemble.validate()?;
         self.ensemble = ensemble;
         self.self_stress = None;
+        if !self.exact_events() {
+            // the next step solves under it
+            return Ok(());
+        }
         let cand = self.net.clone();
         let f0 = self.fnet.iter().map(|f| f.max(0.0)).collect();
         self.solve_lcp(cand, f0, self.mask.clone())?;
@@ -907,6 +949,9 @@ where
     /// Advances until one more collision has been resolved, or by at most `max_strain`.
     /// Returns whether a collision happened.
     pub fn next_collision(&mut self, max_strain: f64) -> Result<bool> {
+        if !self.exact_events() {
+            return Err(AsmError::invalid("integrator", self.acc.integrator.name(), "\"events\" with model \"hard\": only exact events locate collisions"));
+        }
         let (c0, end) = (self.stats.collisions, self.strain + max_strain);
         while self.stats.collisions == c0 && self.strain < end {
             self.step(end - self.strain)?;
@@ -930,7 +975,7 @@ where
         }
         while self.strain < target {
             let remaining = target - self.strain;
-            self.step(remaining)?;
+            self.advance(remaining)?;
             self.poll()?;
         }
         Ok(())
@@ -977,7 +1022,7 @@ where
             let dt_hit = if k != 0.0 && x.is_finite() { x / k } else { f64::INFINITY };
             let dt_hit = if dt_hit > 0.0 { dt_hit } else { f64::INFINITY };
             let before = self.strain;
-            self.step(dt_hit.min(self.acc.max_step))?;
+            self.advance(dt_hit.min(self.acc.max_step))?;
             self.poll()?;
             if self.strain == before {
                 continue;

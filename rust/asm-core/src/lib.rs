@@ -17,7 +17,7 @@ pub use broadphase::{BroadPhase, Dim, LeBox};
 pub use engine::{Interrupt, Event, EventKind, SavedState, Simulation, Stats, SINGULAR_RESPONSE};
 pub use observe::{rattlers, Fields, Observe, PreState};
 pub use error::{AsmError, Result};
-pub use params::{Accuracy, Ensemble};
+pub use params::{Accuracy, Ensemble, Integrator, Model};
 pub use prepare::{prepare, prepare_from, start, start_from, Preparation, PrepareParams, Sizes, Stage, Start, Target};
 pub use record::Configuration;
 pub use solver::SolverPolicy;

@@ -36,6 +36,84 @@ impl Ensemble {
     }
 }
 
+/// How the trajectory is integrated.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Integrator {
+    /// Exact events: every collision and opening located and resolved one at a time, the
+    /// trajectory between them integrated on the fixed contact network.
+    #[default]
+    Events,
+    /// Time-stepped hard contacts (contact dynamics in the style of Moreau, overdamped): a
+    /// fixed strain step `step`, each one LCP over every pair in the neighbour list with its
+    /// end-of-step gap linearised over the step. Many collisions fall inside one step; none
+    /// is located, and the overlap left is of second order in the step.
+    Steps,
+}
+
+impl Integrator {
+    /// Names as in scenes and the Python API.
+    pub const NAMES: &'static str = "\"events\" or \"steps\"";
+    /// The integrator of a name.
+    pub fn from_name(name: &str) -> Option<Integrator> {
+        match name {
+            "events" => Some(Integrator::Events),
+            "steps" => Some(Integrator::Steps),
+            _ => None,
+        }
+    }
+    /// Its name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Integrator::Events => "events",
+            Integrator::Steps => "steps",
+        }
+    }
+}
+
+/// The contact law.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum Model {
+    /// Hard contacts: no overlap, forces from the constraints (the ASM).
+    #[default]
+    Hard,
+    /// Soft contacts (the Durian bubble model): an overlapping pair repels with k·δ along its
+    /// normal, δ the overlap, in the same affine solvent. The hard-sphere limit is p/k → 0.
+    Soft {
+        /// Stiffness k [η0 γ̇ per diameter].
+        stiffness: f64,
+    },
+}
+
+impl Model {
+    /// Names as in scenes and the Python API.
+    pub const NAMES: &'static str = "\"hard\" or \"soft\"";
+    /// The model of a name, with its stiffness (only read for `"soft"`).
+    pub fn from_name(name: &str, stiffness: f64) -> Result<Model> {
+        match name {
+            "hard" => Ok(Model::Hard),
+            "soft" => {
+                positive("stiffness", stiffness)?;
+                Ok(Model::Soft { stiffness })
+            }
+            other => Err(AsmError::invalid("model", format!("{other:?}"), Self::NAMES)),
+        }
+    }
+    /// Its name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Model::Hard => "hard",
+            Model::Soft { .. } => "soft",
+        }
+    }
+    /// Checks the stiffness.
+    pub fn validate(&self) -> Result<()> {
+        match *self {
+            Model::Hard => Ok(()),
+            Model::Soft { stiffness } => positive("stiffness", stiffness),
+        }
+    }
+}
+
 /// Accuracy knobs of the event-driven integration, in units of strain and of the mean
 /// diameter. What each costs in time is measured by the accuracy benchmark.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -63,6 +141,11 @@ pub struct Accuracy {
     /// How the solves with $N$ are done (every policy gives the same trajectory to round-off
     /// amplified by the dynamics; they differ in time).
     pub solver: SolverPolicy,
+    /// Exact events or fixed steps.
+    pub integrator: Integrator,
+    /// The strain step of [`Integrator::Steps`], and the largest step of a soft model (whose
+    /// step is also bounded by its stiffness).
+    pub step: f64,
 }
 
 impl Default for Accuracy {
@@ -77,6 +160,8 @@ impl Default for Accuracy {
             skin: 0.3,
             solver_tol: 1e-14,
             solver: SolverPolicy::default(),
+            integrator: Integrator::Events,
+            step: 1e-4,
         }
     }
 }
@@ -134,6 +219,7 @@ impl Accuracy {
         positive("force_tol", self.force_tol)?;
         positive("projection_tol", self.projection_tol)?;
         positive("skin", self.skin)?;
+        positive("step", self.step)?;
         if !(self.solver_tol >= 1e-16 && self.solver_tol <= 1e-6) {
             return Err(AsmError::invalid("solver_tol", self.solver_tol, "a number in [1e-16, 1e-6]"));
         }

@@ -533,9 +533,9 @@ where
 {
     let observe = sim.observe();
     let mut prep = start_from(sim, pressure, max_compression_rate, equilibration_strain)?;
-    sim.set_observe(Observe::NONE);
+    sim.set_observe(Observe::NONE)?;
     prep.finish(sim)?;
-    sim.set_observe(observe);
+    sim.set_observe(observe)?;
     Ok(())
 }
 
@@ -553,7 +553,9 @@ where
 {
     let (mut sim, mut prep) = start::<D>(p, None)?;
     prep.finish(&mut sim)?;
-    sim.set_observe(Observe::default());
+    if sim.exact_events() {
+        sim.set_observe(Observe::default())?;
+    }
     Ok(sim)
 }
 
@@ -630,7 +632,7 @@ where
             (sim, 20.0 + 10.0 * (phi / phi0).ln() / p.max_compression_rate)
         }
     };
-    sim.set_observe(Observe::NONE);
+    sim.set_observe(Observe::NONE)?;
     sim.set_interrupt(interrupt);
     let prep = Preparation { target: p.target, max_compression_rate: p.max_compression_rate, give_up, equilibration_strain: p.equilibration_strain, compressed_at: None, done: false };
     Ok((sim, prep))

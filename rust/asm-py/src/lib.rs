@@ -2,7 +2,7 @@
 //! lives in the `asm_rs` package; this crate only converts arrays and errors.
 
 use asm_core::{
-    Accuracy, AsmError, SolverPolicy, BroadPhase, Dim, Ensemble, Event, EventKind, Interrupt, Observe, Preparation, PrepareParams,
+    Accuracy, AsmError, Integrator, Model, SolverPolicy, BroadPhase, Dim, Ensemble, Event, EventKind, Interrupt, Observe, Preparation, PrepareParams,
     SavedState, Simulation, Sizes, Stage, Start, Stats, Target,
 };
 use std::sync::{Arc, Mutex};
@@ -101,7 +101,10 @@ trait AnySim: Send + Sync {
     fn floor(&self) -> asm_core::solver::Floor;
     fn run_to(&mut self, target: f64) -> asm_core::Result<()>;
     fn observe(&self) -> Observe;
-    fn set_observe(&mut self, o: Observe);
+    fn set_observe(&mut self, o: Observe) -> asm_core::Result<()>;
+    fn model(&self) -> Model;
+    fn set_model(&mut self, m: Model) -> asm_core::Result<()>;
+    fn to_exact(&mut self) -> asm_core::Result<()>;
     fn n_events(&self) -> u64;
     fn n_collisions(&self) -> u64;
     fn rattlers(&self) -> Vec<bool>;
@@ -195,8 +198,17 @@ where
     fn observe(&self) -> Observe {
         Simulation::observe(self)
     }
-    fn set_observe(&mut self, o: Observe) {
+    fn set_observe(&mut self, o: Observe) -> asm_core::Result<()> {
         Simulation::set_observe(self, o)
+    }
+    fn model(&self) -> Model {
+        Simulation::model(self)
+    }
+    fn set_model(&mut self, m: Model) -> asm_core::Result<()> {
+        Simulation::set_model(self, m)
+    }
+    fn to_exact(&mut self) -> asm_core::Result<()> {
+        Simulation::to_exact(self)
     }
     fn n_events(&self) -> u64 {
         Simulation::n_events(self)
@@ -255,6 +267,12 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
                     .ok_or_else(|| to_pyerr(py, AsmError::invalid("solver", format!("{name:?}"), SOLVERS)))?;
                 continue;
             }
+            if key == "integrator" {
+                let bad = || to_pyerr(py, AsmError::invalid("integrator", format!("{v}"), Integrator::NAMES));
+                let name: String = v.extract().map_err(|_| bad())?;
+                a.integrator = Integrator::from_name(&name).ok_or_else(bad)?;
+                continue;
+            }
             let slot = match key.as_str() {
                 "max_step" => &mut a.max_step,
                 "trajectory_tol" => &mut a.trajectory_tol,
@@ -264,13 +282,14 @@ fn accuracy_of(acc: Option<&Bound<'_, PyDict>>) -> PyResult<Accuracy> {
                 "projection_tol" => &mut a.projection_tol,
                 "skin" => &mut a.skin,
                 "solver_tol" => &mut a.solver_tol,
+                "step" => &mut a.step,
                 _ => {
                     return Err(to_pyerr(
                         py,
                         AsmError::invalid(
                             "accuracy",
                             format!("{key:?}"),
-                            "keys max_step, trajectory_tol, max_displacement, event_tol, force_tol, projection_tol, skin, solver_tol, solver",
+                            "keys max_step, trajectory_tol, max_displacement, event_tol, force_tol, projection_tol, skin, solver_tol, solver, integrator, step",
                         ),
                     ))
                 }
@@ -303,6 +322,8 @@ fn accuracy_dict<'py>(py: Python<'py>, a: Accuracy) -> PyResult<Bound<'py, PyDic
     d.set_item("skin", a.skin)?;
     d.set_item("solver_tol", a.solver_tol)?;
     d.set_item("solver", a.solver.name())?;
+    d.set_item("integrator", a.integrator.name())?;
+    d.set_item("step", a.step)?;
     Ok(d)
 }
 
@@ -649,8 +670,33 @@ impl PySimulation {
     }
     /// Sampling periods (every k-th collision, 0 = never) of the per-collision observables.
     #[pyo3(signature = (response_every, pre_state_every, fields_every))]
-    fn set_observe(&mut self, response_every: u64, pre_state_every: u64, fields_every: u64) {
-        self.inner.set_observe(Observe { response_every, pre_state_every, fields_every });
+    fn set_observe(&mut self, py: Python<'_>, response_every: u64, pre_state_every: u64, fields_every: u64) -> PyResult<()> {
+        self.inner.set_observe(Observe { response_every, pre_state_every, fields_every }).map_err(|e| to_pyerr(py, e))
+    }
+    /// Switches the contact law: "hard", or "soft" with its stiffness (see the core's
+    /// `set_model`).
+    #[pyo3(signature = (model, stiffness=None))]
+    fn set_model(&mut self, py: Python<'_>, model: &str, stiffness: Option<f64>) -> PyResult<()> {
+        let m = match (model, stiffness) {
+            ("soft", None) => Err(AsmError::invalid("stiffness", "None", "a finite number > 0 with model=\"soft\"")),
+            ("hard", Some(k)) => Err(AsmError::invalid("stiffness", k, "None with model=\"hard\"")),
+            (name, k) => Model::from_name(name, k.unwrap_or(f64::NAN)),
+        }
+        .map_err(|e| to_pyerr(py, e))?;
+        let inner = &mut self.inner;
+        py.detach(|| inner.set_model(m)).map_err(|e| to_pyerr(py, e))
+    }
+    /// The contact law as (name, stiffness); the stiffness is None for "hard".
+    fn model(&self) -> (&'static str, Option<f64>) {
+        match self.inner.model() {
+            Model::Hard => ("hard", None),
+            Model::Soft { stiffness } => ("soft", Some(stiffness)),
+        }
+    }
+    /// The hand-over to exact hard contacts: a projection onto touching and the exact LCP.
+    fn to_exact(&mut self, py: Python<'_>) -> PyResult<()> {
+        let inner = &mut self.inner;
+        py.detach(|| inner.to_exact()).map_err(|e| to_pyerr(py, e))
     }
     fn observe(&self) -> (u64, u64, u64) {
         let o = self.inner.observe();
@@ -687,9 +733,12 @@ impl PySimulation {
         let a = st.accuracy;
         d.set_item(
             "accuracy",
-            PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin, a.solver_tol, a.trajectory_tol]),
+            PyArray1::from_vec(py, vec![a.max_step, a.max_displacement, a.event_tol, a.force_tol, a.projection_tol, a.skin, a.solver_tol, a.trajectory_tol, a.step]),
         )?;
         d.set_item("solver", a.solver.name())?;
+        d.set_item("integrator", a.integrator.name())?;
+        d.set_item("model", st.model.name())?;
+        d.set_item("stiffness", match st.model { Model::Soft { stiffness } => stiffness, Model::Hard => f64::NAN })?;
         let o = st.observe;
         d.set_item("observe", PyArray1::from_vec(py, vec![o.response_every, o.pre_state_every, o.fields_every]))?;
         d.set_item("net", PyArray1::from_vec(py, st.net.iter().flat_map(|&(i, k)| [i as i64, k as i64]).collect()))?;
@@ -723,10 +772,18 @@ impl PySimulation {
                 max_compression_rate: get("max_compression_rate")?.extract()?,
             },
         };
-        // checkpoints written before trajectory_tol existed hold 7 knobs: the default is taken
-        if !(acc.len() == 7 || acc.len() == 8) || obs.len() != 3 || net.len() % 2 != 0 {
+        // checkpoints written before trajectory_tol (step) existed hold 7 (8) knobs: the
+        // default is taken, as for the integrator and the model
+        if !(7..=9).contains(&acc.len()) || obs.len() != 3 || net.len() % 2 != 0 {
             return Err(to_pyerr(py, AsmError::invalid("checkpoint", "malformed accuracy/observe/net", "a dict from save()")));
         }
+        let opt_str = |k: &str| -> PyResult<Option<String>> { d.get_item(k)?.map(|v| v.extract()).transpose() };
+        let integrator = match opt_str("integrator")? {
+            None => Integrator::Events,
+            Some(name) => Integrator::from_name(&name).ok_or_else(|| to_pyerr(py, AsmError::invalid("integrator", format!("{name:?}"), Integrator::NAMES)))?,
+        };
+        let stiffness: f64 = d.get_item("stiffness")?.map(|v| v.extract()).transpose()?.unwrap_or(f64::NAN);
+        let model = Model::from_name(&opt_str("model")?.unwrap_or_else(|| "hard".into()), stiffness).map_err(|e| to_pyerr(py, e))?;
         let sd: Bound<'_, PyDict> = get("stats")?.cast_into()?;
         let stat = |k: &str| -> PyResult<u64> { Ok(sd.get_item(k)?.map(|v| v.extract()).transpose()?.unwrap_or(0)) };
         let stats = Stats {
@@ -764,7 +821,10 @@ impl PySimulation {
                 solver_tol: acc[6],
                 trajectory_tol: acc.get(7).copied().unwrap_or(Accuracy::default().trajectory_tol),
                 solver,
+                integrator,
+                step: acc.get(8).copied().unwrap_or(Accuracy::default().step),
             },
+            model,
             observe: Observe { response_every: obs[0], pre_state_every: obs[1], fields_every: obs[2] },
             net: net.chunks_exact(2).map(|c| (c[0] as u32, c[1] as u32)).collect(),
             mask: get("mask")?.extract()?,

@@ -163,12 +163,14 @@ where
     /// strictly convex QP ($N + \rho I$) solved by Lawson–Hanson, so that a singular $N$ (rigid
     /// loops, states of self-stress) needs no special case. Warm-started from the feasible
     /// forces `f` (≥ 0) on the candidates marked `active`; on return they hold the solution.
-    /// Returns κ.
-    pub(super) fn lawson_hanson(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool]) -> Result<f64> {
+    /// Returns κ. `bias` is empty for the instantaneous LCP of touching pairs; a fixed step
+    /// passes each candidate's $h_c/\Delta\gamma$ (already in `geo.gamma`), and every candidate
+    /// may then join, whatever its gap.
+    pub(super) fn lawson_hanson(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool], bias: &[f64]) -> Result<f64> {
         let mut centre = f.to_vec();
         let mut kc = self.kappa;
         for _ in 0..MAX_PROX {
-            let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc)?;
+            let kappa = self.lawson_hanson_prox(cand, geo, f, active, &centre, kc, bias)?;
             let j = self.factor(cand, active, geo, self.epoch);
             if self.prox_converged(j, geo, active, f, kappa, self.acc.solver_tol) {
                 self.pin_self_stress(j, geo, active, f);
@@ -182,14 +184,15 @@ where
 
     /// Lawson–Hanson on one proximal subproblem (centre `c`, κ `kc`); every iteration reuses
     /// the symbolic factor of `cand`.
-    pub(super) fn lawson_hanson_prox(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool], c: &[f64], kc: f64) -> Result<f64> {
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn lawson_hanson_prox(&mut self, cand: &[(u32, u32)], geo: &Geometry, f: &mut [f64], active: &mut [bool], c: &[f64], kc: f64, bias: &[f64]) -> Result<f64> {
         let volume = self.volume();
         let epoch = self.epoch;
         let m = cand.len();
         let max_iter = 10 * m + 100;
         let mut iter = 0;
         let wtol = self.velocity_tol();
-        let eh = self.acc.event_tol * self.mean_diameter;
+        let eh = if bias.is_empty() { self.acc.event_tol * self.mean_diameter } else { f64::INFINITY };
         // a candidate whose addition gives it no force (a gradient at round-off level) is not
         // tried again in this subproblem
         let mut refused = vec![false; m];
@@ -212,7 +215,7 @@ where
                     if active[x] {
                         return z[x] <= 0.0;
                     }
-                    geo.gap[x] < eh && self.joining_rate(cand, &vna, kappa, c, x) < -wtol
+                    geo.gap[x] < eh && self.joining_rate(cand, &vna, kappa, c, bias, x) < -wtol
                 })
                 .collect();
             if flip.is_empty() {
@@ -266,7 +269,7 @@ where
             let vna = self.vna_of(cand, &geo.normals, f);
             let mut worst = (-wtol, usize::MAX);
             for x in (0..m).filter(|&x| !active[x] && !refused[x] && geo.gap[x] < eh) {
-                let w = self.joining_rate(cand, &vna, kappa, c, x);
+                let w = self.joining_rate(cand, &vna, kappa, c, bias, x);
                 if w < worst.0 {
                     worst = (w, x);
                 }
@@ -281,11 +284,11 @@ where
 
     /// The gradient of a proximal subproblem (centre `c`) at the inactive candidate `x`: its
     /// radial velocity at the non-affine velocities `vna` and κ `kappa`, less ρ c_x. It joins
-    /// the active set when this is negative (it would close).
-    fn joining_rate(&self, cand: &[(u32, u32)], vna: &[Vect<D>], kappa: f64, c: &[f64], x: usize) -> f64 {
+    /// the active set when this is negative (it would close). A fixed step adds `bias`.
+    fn joining_rate(&self, cand: &[(u32, u32)], vna: &[Vect<D>], kappa: f64, c: &[f64], bias: &[f64], x: usize) -> f64 {
         let (i, k) = cand[x];
         let d = Self::separation(&self.pos, self.bx, i, k);
-        self.radial_velocity(&d, vna, kappa, i, k) - PROX_SHIFT * c[x]
+        self.radial_velocity(&d, vna, kappa, i, k) - PROX_SHIFT * c[x] + bias.get(x).copied().unwrap_or(0.0)
     }
 
     /// Solves the LCP over the candidate pairs `cand` (sorted; they become the pattern of N),
@@ -297,7 +300,7 @@ where
         let mut f = f0;
         let mut active = active0;
         let was_active = active.clone();
-        let kappa = self.lawson_hanson(&cand, &geo, &mut f, &mut active)?;
+        let kappa = self.lawson_hanson(&cand, &geo, &mut f, &mut active, &[])?;
         self.net = cand;
         self.mask = active;
         self.ngeo = geo;

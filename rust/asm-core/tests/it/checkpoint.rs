@@ -47,8 +47,8 @@ fn restored_checkpoint_continues_bit_for_bit() {
 fn unrequested_observables_are_not_computed() {
     let mut a = state(64, 10.0, 4);
     let mut twin = state(64, 10.0, 4);
-    a.set_observe(Observe::NONE);
-    twin.set_observe(Observe { response_every: 1, pre_state_every: 1, fields_every: 1 });
+    a.set_observe(Observe::NONE).unwrap();
+    twin.set_observe(Observe { response_every: 1, pre_state_every: 1, fields_every: 1 }).unwrap();
     let s0 = a.stats();
     a.run(0.05).unwrap();
     twin.run(0.05).unwrap();
@@ -59,7 +59,7 @@ fn unrequested_observables_are_not_computed() {
     assert_eq!((s1.responses, s1.pre_states, s1.fields), (s0.responses, s0.pre_states, s0.fields));
     assert!(a.events().iter().all(|e| e.f_coll.is_nan() && e.pre.is_none() && e.fields.is_none()));
     // every 3rd collision: response and fields; pre-state at every collision
-    a.set_observe(Observe { response_every: 3, pre_state_every: 1, fields_every: 3 });
+    a.set_observe(Observe { response_every: 3, pre_state_every: 1, fields_every: 3 }).unwrap();
     a.reset_log();
     a.run(0.05).unwrap();
     let s2 = a.stats();
