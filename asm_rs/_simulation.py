@@ -532,16 +532,15 @@ class Simulation:
 
     @property
     def max_overlap(self) -> float:
-        """The largest overlap of a contact, −min(gap, 0), in length units (0 for exact
-        events up to the projection tolerance)."""
-        g = self.contact_gaps
-        return float(max(0.0, -g.min())) if g.size else 0.0
+        """The largest overlap −h of a pair (length units; 0 when none overlaps): round-off
+        for exact events, what a fixed step's linearisation or a soft contact leaves
+        otherwise."""
+        return self._sim.overlaps()[0]
 
     @property
     def mean_overlap(self) -> float:
-        """The mean of −min(gap, 0) over the contacts."""
-        g = self.contact_gaps
-        return float(np.maximum(-g, 0.0).mean()) if g.size else 0.0
+        """The mean overlap of the overlapping pairs (0 when none overlaps)."""
+        return self._sim.overlaps()[1]
 
     def to_exact(self) -> Simulation:
         """Hands the state over to exact events: its touching and overlapping pairs are

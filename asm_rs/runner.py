@@ -339,6 +339,7 @@ class _Run:
                 "n_events": pa.array([s.n_events], pa.int64()),
                 "max_overlap": [s.max_overlap],
                 "mean_overlap": [s.mean_overlap],
+                "max_contact_gap": [float(np.abs(s.contact_gaps).max()) if len(contacts) else 0.0],
             })
         )
 

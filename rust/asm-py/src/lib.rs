@@ -105,6 +105,7 @@ trait AnySim: Send + Sync {
     fn model(&self) -> Model;
     fn set_model(&mut self, m: Model) -> asm_core::Result<()>;
     fn to_exact(&mut self) -> asm_core::Result<()>;
+    fn overlaps(&self) -> (f64, f64);
     fn n_events(&self) -> u64;
     fn n_collisions(&self) -> u64;
     fn rattlers(&self) -> Vec<bool>;
@@ -209,6 +210,9 @@ where
     }
     fn to_exact(&mut self) -> asm_core::Result<()> {
         Simulation::to_exact(self)
+    }
+    fn overlaps(&self) -> (f64, f64) {
+        Simulation::overlaps(self)
     }
     fn n_events(&self) -> u64 {
         Simulation::n_events(self)
@@ -692,6 +696,10 @@ impl PySimulation {
             Model::Hard => ("hard", None),
             Model::Soft { stiffness } => ("soft", Some(stiffness)),
         }
+    }
+    /// (largest, mean) overlap of the overlapping pairs of the neighbour list.
+    fn overlaps(&self) -> (f64, f64) {
+        self.inner.overlaps()
     }
     /// The hand-over to exact hard contacts: a projection onto touching and the exact LCP.
     fn to_exact(&mut self, py: Python<'_>) -> PyResult<()> {

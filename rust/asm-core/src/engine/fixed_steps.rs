@@ -46,7 +46,7 @@ where
     }
 
     /// Moves every particle by `dt` along the affine flow (dilation κ) plus `vna`, with the
-    /// box, and books the motion against the neighbour list's skin. Fails when one step uses
+    /// box (its Lees–Edwards offset tracks the strain to O(κ dγ²) a step), and books the motion against the neighbour list's skin. Fails when one step uses
     /// more than the skin (the list could miss a pair): the step is too long for it.
     fn move_by(&mut self, dt: f64, vna: &[Vect<D>], kappa: f64) -> Result<()> {
         let (l0, o0) = (self.bx.length, self.bx.offset);
@@ -55,8 +55,10 @@ where
             vf[0] += p[1];
             *p += (vf + v) * dt;
         }
+        // the offset moves with the images' flow, (L + κ δx) dγ: the step is one linear map of
+        // every separation, so the true gap is never below the linearised one (no overlap)
         let l1 = l0 * (1.0 + kappa * dt);
-        self.bx = LeBox { length: l1, offset: (o0 / l0 + dt) * l1 };
+        self.bx = LeBox { length: l1, offset: o0 + dt * (l0 + kappa * o0) };
         for (u, v) in self.nlist.u.iter_mut().zip(vna) {
             *u += v * dt;
         }
@@ -179,6 +181,22 @@ where
         self.commit();
     }
 
+    /// The overlaps −h > 0 of the pairs of the neighbour list (every pair that can touch):
+    /// the largest and the mean over the overlapping ones, (0, 0) when none overlaps. Round-off
+    /// for exact events; what a fixed step's linearisation or a soft contact leaves otherwise.
+    pub fn overlaps(&self) -> (f64, f64) {
+        let (mut max, mut sum, mut n) = (0.0f64, 0.0, 0usize);
+        for &(i, k) in self.nlist.pairs.iter().chain(&self.contacts) {
+            let h = Self::separation(&self.pos, self.bx, i, k).norm() - self.radii[i as usize] - self.radii[k as usize];
+            if h < 0.0 {
+                max = max.max(-h);
+                sum -= h;
+                n += 1;
+            }
+        }
+        (max, if n > 0 { sum / n as f64 } else { 0.0 })
+    }
+
     /// Switches the contact law. To soft at constant pressure: the box and the positions are
     /// compressed affinely by the ε that puts p* into the springs of the current contacts,
     /// $\varepsilon = p^* D\Omega / (k \sum_c r_c^2)$ (a hard state's touching pairs then
@@ -221,15 +239,15 @@ where
         self.onto_touching()
     }
 
-    /// The touching and overlapping pairs of the neighbour list are projected onto touching
-    /// (pairs the projection pushes into overlap join them), and the exact LCP over them
-    /// makes the state.
+    /// The current contacts (a fixed step's may end a little apart) and every touching or
+    /// overlapping pair of the neighbour list are projected onto touching (pairs the
+    /// projection pushes into overlap join them), and the exact LCP over them makes the state.
     fn onto_touching(&mut self) -> Result<()> {
         self.rebuild_neighbours();
         let pairs = self.nlist.pairs.clone();
         let geo = self.geometry(&self.pos, self.bx, &pairs);
         let close = 1e-9 * self.mean_diameter;
-        let mut net: Vec<(u32, u32)> = pairs.iter().zip(&geo.gap).filter(|&(_, &h)| h <= close).map(|(p, _)| *p).collect();
+        let mut net: Vec<(u32, u32)> = pairs.iter().zip(&geo.gap).filter(|&(p, &h)| h <= close || self.is_contact(*p)).map(|(p, _)| *p).collect();
         net.sort_unstable();
         for _ in 0..8 {
             let mask = vec![true; net.len()];
