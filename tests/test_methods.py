@@ -242,3 +242,35 @@ def test_per_collision_observables_need_exact_events() -> None:
     ok = asm_rs.Scene.from_dict({"ensemble": {"pressure": 100.0}, "accuracy": {"integrator": "steps"},
                                  "observables": {"timeseries": {}, "snapshots": {}}})
     assert not ok.exact_events
+
+
+SCENE = {"system": {"n": 64, "seed": 2}, "ensemble": {"pressure": 100.0, "max_compression_rate": 10.0},
+         "prepare": {"equilibration_strain": 0.02}, "run": {"strain": 0.02, "chunk": 0.005},
+         "observables": {"timeseries": {"interval": 0.005}, "snapshots": {"interval": 0.01}}}
+
+
+@pytest.mark.parametrize("method", [{"accuracy": {"integrator": "steps", "step": 1e-4}},
+                                    {"system": {"n": 64, "seed": 2, "model": "soft", "stiffness": 1e4}}])
+def test_scenes_run_by_the_cheaper_methods(tmp_path: object, method: dict) -> None:
+    import polars as pl
+
+    out = asm_rs.run_scene(asm_rs.Scene.from_dict({**SCENE, **method}), tmp_path / "run")  # type: ignore[operator]
+    ts = pl.read_parquet(out / "timeseries")
+    assert len(ts) == 5 and ts["pressure"].is_finite().all()
+    assert ts["pressure"].to_numpy() == pytest.approx(100.0, rel=1e-3)
+    soft = "system" in method
+    assert (ts["max_overlap"] > 1e-3).all() if soft else (ts["max_overlap"] < 1e-14).all()
+    assert ts["n_events"].max() == 0
+    assert len(pl.read_parquet(out / "snapshots")) == 3 * 64
+
+
+def test_equilibration_by_steps_hands_over_to_exact_events(tmp_path: object) -> None:
+    import polars as pl
+
+    scene = asm_rs.Scene.from_dict({**SCENE, "prepare": {"equilibration_strain": 0.02, "equilibration_integrator": "steps"},
+                                    "observables": {"collisions": {}, "timeseries": {"interval": 0.005}}})
+    out = asm_rs.run_scene(scene, tmp_path / "run")  # type: ignore[operator]
+    coll = pl.read_parquet(out / "collisions")
+    assert len(coll) > 0 and coll["omega_c"].is_finite().all()
+    ts = pl.read_parquet(out / "timeseries")
+    assert (ts["max_overlap"] < 1e-12).all() and (ts["max_contact_gap"] < 1e-12).all()
