@@ -46,11 +46,15 @@ def accuracy_preset(name: Preset) -> Accuracy:
 def _accuracy(accuracy: Accuracy | Preset | None, solver: Solver | None,
               integrator: Integrator | None = None) -> dict[str, object]:
     base = accuracy_preset(accuracy) if isinstance(accuracy, str) else accuracy
-    acc: dict[str, object] = dict(base or {})
+    acc: dict[str, object] = {k: v for k, v in (base or {}).items() if v is not None}
     if solver is not None:
         acc["solver"] = solver
     if integrator is not None:
         acc["integrator"] = integrator
+    if acc.get("integrator") == "steps" and "solver" not in acc:
+        # a fixed step changes many contacts at once: a stale factor preconditions badly
+        # (2D N = 4096, dγ = 1e-4: 1.93 s a step with "pcg", 0.11 s with "refactor")
+        acc["solver"] = "refactor"
     return acc
 
 
@@ -153,7 +157,7 @@ class Simulation:
         ``ensemble="pressure"`` needs ``pressure`` (the target p*). ``accuracy`` is a
         dict of knobs or a preset name (:func:`accuracy_preset`). ``solver`` (or
         ``accuracy["solver"]``) picks how the solves with N are done: ``"pcg"`` (default),
-        ``"reuse"`` or ``"refactor"`` (see the README).
+        ``"reuse"`` or ``"refactor"`` (the default with ``integrator="steps"``; see the README).
 
         ``integrator="steps"`` (or ``accuracy["integrator"]``) integrates by fixed strain
         steps ``accuracy["step"]`` of hard contacts, one LCP a step, instead of exact events;

@@ -574,7 +574,7 @@ def _start_from(scene: Scene, src: Path) -> tuple[Simulation, _Preparation]:
     state = sim.save_state()
     acc = vars(scene.accuracy)
     state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol", "trajectory_tol", "step")]
-    state["solver"] = acc["solver"]
+    state["solver"] = acc["solver"] or ("refactor" if acc["integrator"] == "steps" else "pcg")
     state["integrator"] = acc["integrator"]
     sim = Simulation.restore(state)
     sim.set_observe(response_every=0)

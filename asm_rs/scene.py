@@ -177,7 +177,8 @@ class AccuracySpec:
     projection_tol: float = 1e-13
     skin: float = 0.3
     solver_tol: float = 1e-14
-    solver: Literal["refactor", "reuse", "pcg"] = "pcg"
+    #: how the solves with N are done; unset: "pcg" for exact events, "refactor" for steps
+    solver: Literal["refactor", "reuse", "pcg"] | None = None
     #: exact events, or fixed strain steps of hard contacts (one LCP each)
     integrator: Literal["events", "steps"] = "events"
     #: the fixed strain step (``integrator = "steps"``; the largest step of a soft model)

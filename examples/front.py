@@ -18,7 +18,8 @@ Pareto PNG per observable. Settings run `--jobs` at a time, one process each.
 
 `--scaling`: the time per unit strain against N (2D p = 100; the recorded N = 256 and 1024
 states, N = 4096 and 16384 the N = 1024 state tiled) of the three methods at the settings of
-their 3-SE line in the front, side by side, with fitted exponents.
+their 3-SE line in the front (exact `fast`, `--step`, `--stiffness`), one after another, with
+fitted exponents.
 
 `--handover`: prepared from random, equilibrated by exact events, or by fixed steps and then
 handed over to exact events (`prepare.equilibration_integrator = "steps"`), the same strain,
@@ -256,7 +257,7 @@ def scaling(args: argparse.Namespace) -> None:
     """Time per unit strain against N for the three methods at their given settings."""
     p = 100.0
     base = state(2, 1024, p)
-    methods = {"exact, balanced": dict(), f"steps, dγ={args.step:g}": dict(integrator="steps", accuracy=dict(step=args.step)),
+    methods = {"exact, fast": dict(accuracy="fast"), f"steps, dγ={args.step:g}": dict(integrator="steps", accuracy=dict(step=args.step)),
                f"soft, p/k={p / args.stiffness:g}": dict(model="soft", stiffness=args.stiffness)}
     rows = []
     for n in args.sizes:
@@ -264,10 +265,10 @@ def scaling(args: argparse.Namespace) -> None:
         row = dict(n=n)
         for name, kw in methods.items():
             sim = simulation(st, p, kw)
-            # about as many collisions (exact: ∝ N per unit strain), steps (20) or soft steps
-            # (their length is 1/(2 k z_max): about 2000) at every N
-            strain = {"exact": 0.05 * 256 / n, "steps": 20 * args.step, "soft": 200.0 / args.stiffness}[method(name)]
-            sim.run(0.2 * strain)
+            # about as many collisions (exact: ∝ N per unit strain), steps (100, after 50) or
+            # soft steps (their length is 1/(2 k z_max): about 2000) at every N
+            strain = {"exact": 0.05 * 256 / n, "steps": 100 * args.step, "soft": 200.0 / args.stiffness}[method(name)]
+            sim.run(0.5 * strain)
             t0 = time.perf_counter()
             sim.run(strain)
             row[name] = (time.perf_counter() - t0) / strain

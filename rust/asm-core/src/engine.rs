@@ -221,6 +221,9 @@ const STAGE_RESIDUAL: f64 = 1e-4;
 /// Solves of block principal pivoting at most, before Lawson–Hanson goes on (see
 /// `lawson_hanson_prox`).
 const BULK_PIVOTS: usize = 6;
+/// Outer iterations of a fixed step's LCP in which every candidate that would close joins at
+/// once, before Lawson–Hanson's one at a time (`lawson_hanson_prox`).
+const BULK_JOINS: usize = 20;
 /// Active contacts with z ≤ 0 at the first solve up to which the LCP goes by Lawson–Hanson's
 /// ratio test from the start (one leaves per solve; block pivoting drops them all and may
 /// bring some back, a solve more when they are few).

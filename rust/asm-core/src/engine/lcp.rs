@@ -204,6 +204,7 @@ where
         // positive part, from which Lawson–Hanson below goes on (feasible, and it ends at the
         // same unique solution)
         let mut infeasible = usize::MAX;
+        let mut outer = 0;
         for bulk in 0.. {
             iter += 1;
             let j = self.factor(cand, active, geo, epoch);
@@ -268,14 +269,27 @@ where
             // a candidate of the pattern that has moved apart is no contact and never joins
             let vna = self.vna_of(cand, &geo.normals, f);
             let mut worst = (-wtol, usize::MAX);
+            let mut joining = Vec::new();
             for x in (0..m).filter(|&x| !active[x] && !refused[x] && geo.gap[x] < eh) {
                 let w = self.joining_rate(cand, &vna, kappa, c, bias, x);
+                if w < -wtol {
+                    joining.push(x);
+                }
                 if w < worst.0 {
                     worst = (w, x);
                 }
             }
             if worst.1 == usize::MAX {
                 return Ok(kappa);
+            }
+            outer += 1;
+            if !bias.is_empty() && outer <= BULK_JOINS {
+                // a fixed step closes many pairs at once: all that would close join together
+                // (the ratio test drops those that should not), then one at a time, as
+                // Lawson–Hanson, which terminates
+                joining.iter().for_each(|&x| active[x] = true);
+                added = usize::MAX;
+                continue;
             }
             active[worst.1] = true;
             added = worst.1;
