@@ -1,7 +1,8 @@
 //! The two cheaper methods, on the engine's geometry, neighbour list and solvers: fixed strain
 //! steps with hard contacts (one LCP a step, contact dynamics in the style of Moreau for the
 //! overdamped ASM), and soft contacts (harmonic repulsion, explicit Euler under the stiffness
-//! bound). Neither locates an event; both leave overlaps, reported by the state's gaps.
+//! bound). Neither locates an event. A fixed step leaves contacts a little apart, never
+//! overlapping; soft contacts overlap by f/k (both shown by `overlaps` and the gaps).
 use super::*;
 
 impl<const D: usize> Simulation<D>
@@ -46,9 +47,25 @@ where
     }
 
     /// Moves every particle by `dt` along the affine flow (dilation κ) plus `vna`, with the
-    /// box (its Lees–Edwards offset tracks the strain to O(κ dγ²) a step), and books the motion against the neighbour list's skin. Fails when one step uses
-    /// more than the skin (the list could miss a pair): the step is too long for it.
+    /// box (its Lees–Edwards offset tracks the strain to O(κ dγ²) a step), and books the
+    /// motion against the neighbour list's skin. Fails, leaving the state as it was, when the
+    /// step would use more than the skin left (the list could miss a pair): it is too long.
     fn move_by(&mut self, dt: f64, vna: &[Vect<D>], kappa: f64) -> Result<()> {
+        let amax = self.radii.iter().cloned().fold(0.0, f64::max);
+        let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
+        let umax = self.nlist.u.iter().zip(vna).map(|(u, v)| (u + v * dt).norm()).fold(0.0, f64::max);
+        let affine = self.nlist.affine + dt * (1.0 + kappa.abs());
+        if 0.9 * self.acc.skin * self.mean_diameter < 2.0 * umax + affine * r_cut {
+            return Err(AsmError::invalid(
+                "step",
+                dt,
+                &format!(
+                    "a step over which no particle moves more than the neighbour skin ({} diameters): \
+                     shorten accuracy.step or widen accuracy.skin",
+                    self.acc.skin
+                ),
+            ));
+        }
         let (l0, o0) = (self.bx.length, self.bx.offset);
         for (p, v) in self.pos.iter_mut().zip(vna) {
             let mut vf = *p * kappa;
@@ -66,20 +83,8 @@ where
         self.strain += dt;
         self.stats.steps += 1;
         self.wrap_all();
-        if self.skin_budget() < 0.0 {
-            return Err(AsmError::invalid(
-                "step",
-                dt,
-                &format!(
-                    "a step over which no particle moves more than the neighbour skin ({} diameters): \
-                     shorten accuracy.step or widen accuracy.skin",
-                    self.acc.skin
-                ),
-            ));
-        }
-        let amax = self.radii.iter().cloned().fold(0.0, f64::max);
-        if self.bx.length <= 2.0 * (2.0 * amax + self.acc.skin * self.mean_diameter) {
-            return Err(AsmError::BoxTooSmall { strain: self.strain, length: self.bx.length, min: 2.0 * (2.0 * amax + self.acc.skin * self.mean_diameter) });
+        if self.bx.length <= 2.0 * r_cut {
+            return Err(AsmError::BoxTooSmall { strain: self.strain, length: self.bx.length, min: 2.0 * r_cut });
         }
         Ok(())
     }
@@ -90,8 +95,9 @@ where
     /// LCP with $\gamma_c$ replaced by $\gamma_c + h_c/\Delta\gamma$, solved by the engine's
     /// Lawson–Hanson from the last step's forces. At constant pressure κ makes $p = p^*$ with
     /// these forces. Then every particle moves by $\Delta\gamma\,V$ (explicit in the
-    /// geometry, implicit in the contacts): a pair that the linearisation closes ends the step
-    /// at an overlap of order $\Delta\gamma^2 |V|^2 / r$. The LCP is always that of the full
+    /// geometry, implicit in the contacts): the true gap at the step's end is never below the
+    /// linearised one, so a pair the step holds ends it a little apart, by
+    /// $O(\Delta\gamma^2 |\Delta V|^2 / r)$, and none overlaps. The LCP is always that of the full
     /// step `accuracy.step`; a shorter `dt` (to land on a run's end) moves by its part of it.
     /// (An LCP over a tiny step would let no contact with a gap at round-off carry force.)
     pub(super) fn hard_step(&mut self, dt: f64) -> Result<()> {
@@ -170,12 +176,12 @@ where
         if !self.nlist.valid {
             self.rebuild_neighbours();
         }
-        let pairs = self.nlist.pairs.clone();
+        let mut pairs = self.nlist.pairs.clone();
+        pairs.sort_unstable();
         let geo = self.geometry(&self.pos, self.bx, &pairs);
         let held: Vec<usize> = (0..pairs.len()).filter(|&c| geo.gap[c] < 0.0).collect();
         self.net = held.iter().map(|&c| pairs[c]).collect();
-        self.net.sort_unstable();
-        self.ngeo = self.geometry(&self.pos, self.bx, &self.net);
+        self.ngeo = subset(&geo, &held, D);
         self.fnet = self.ngeo.gap.iter().map(|h| -stiffness * h).collect();
         self.mask = vec![true; self.net.len()];
         self.commit();
@@ -186,7 +192,9 @@ where
     /// for exact events; what a fixed step's linearisation or a soft contact leaves otherwise.
     pub fn overlaps(&self) -> (f64, f64) {
         let (mut max, mut sum, mut n) = (0.0f64, 0.0, 0usize);
-        for &(i, k) in self.nlist.pairs.iter().chain(&self.contacts) {
+        // the list holds every pair that can touch; before its first build, the contacts
+        let pairs = if self.nlist.pairs.is_empty() { &self.contacts } else { &self.nlist.pairs };
+        for &(i, k) in pairs {
             let h = Self::separation(&self.pos, self.bx, i, k).norm() - self.radii[i as usize] - self.radii[k as usize];
             if h < 0.0 {
                 max = max.max(-h);
