@@ -78,7 +78,25 @@ def assert_physical(sim: asm_rs.Simulation, *, max_rate: float = 0.1, vtol: floa
         # velocities scale with the affine rates |γ| (V_na vanishes at round-off when no
         # contact is loaded)
         vscale = max(np.abs(st["V_na"]).max(initial=0.0), np.abs(gamma).max(initial=0.0), 1e-300)
-        np.testing.assert_allclose(s["nonaffine"], st["V_na"], rtol=0, atol=vtol * vscale)
+        # two solutions whose contact velocities w err by δw differ in u by up to
+        # |δw| / σ_min(S) = |δw| / √λ_min(N) along the active contacts: near a state of
+        # self-stress (λ_min ~ 1e-11 was met: 3D N = 40, p = 653) the residuals at round-off
+        # already move u by more than vtol, while both solve the model
+        def residual(pairs_: np.ndarray, f_: np.ndarray, v: np.ndarray) -> float:
+            act = pairs_[f_ > 0]
+            if not len(act):
+                return 0.0
+            Sa, _, ra, ga = dense.build_S(R, a, L, off, act)
+            return float(np.linalg.norm(Sa @ v.ravel() + ga + s["kappa"] * ra))
+        slack = 0.0
+        if len(c):
+            # the smallest non-zero eigenvalue: N's null space (states of self-stress) moves
+            # no velocity
+            ev = np.linalg.eigvalsh(Sc @ Sc.T)
+            lam = float(ev[ev > 1e-13 * ev[-1]][0])
+            dw = residual(c, s["forces"], s["nonaffine"]) + residual(np.asarray(st["pairs"]).reshape(-1, 2), st["f"], st["V_na"])
+            slack = dw / math.sqrt(lam)
+        np.testing.assert_allclose(s["nonaffine"], st["V_na"], rtol=0, atol=vtol * vscale + slack)
     return s
 
 
