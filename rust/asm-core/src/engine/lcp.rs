@@ -272,7 +272,7 @@ where
             let mut joining = Vec::new();
             for x in (0..m).filter(|&x| !active[x] && !refused[x] && geo.gap[x] < eh) {
                 let w = self.joining_rate(cand, &vna, kappa, c, bias, x);
-                if w < -wtol {
+                if !bias.is_empty() && w < -wtol {
                     joining.push(x);
                 }
                 if w < worst.0 {
