@@ -35,7 +35,8 @@ __all__ = [
     "rattlers", "delta_z", "pair_gaps", "correlation_volume_minima", "constraint_matrix",
     "spectrum", "density_of_states", "onset_frequency",
     "force_distribution", "small_force_exponent", "gap_distribution", "small_gap_exponent",
-    "decorrelation", "decorrelation_strain", "stationarity", "exponent_table", "to_markdown",
+    "decorrelation", "decorrelation_strain", "stationarity", "STATIONARY_COLUMNS", "stationarity_test",
+    "exponent_table", "to_markdown",
 ]  # fmt: skip
 
 Data = Union[pl.DataFrame, pl.LazyFrame, pa.Table]
@@ -964,6 +965,121 @@ def stationarity(
             .with_columns(opened_per_collision=pl.col("opened_at_collision") + per)
         )
     return out.sort(group).drop("_id0", "_id1", "_span", *([] if keys else ["_all"])).to_arrow()
+
+
+#: What :func:`stationarity_test` tests by default: the timeseries columns of φ, the
+#: rattler-free z, μ and Σ V_na² (the run's ``timeseries`` table).
+STATIONARY_COLUMNS = ("phi", "z_rattler_free", "mu", "vna2")
+
+
+def _integrated_autocorrelation(x: Array) -> float:
+    """τ_int = 1/2 + Σ_t ρ(t) in samples, summed up to the first lag M ≥ 5 τ_int(M) (Sokal's
+    window), or over every lag if there is none (a drift: then τ_int is of the series' length).
+    Exponential decay over τ samples gives τ_int ≈ τ; a constant series gives 1/2."""
+    n = x.size
+    d = x - x.mean()
+    var = float(d @ d)
+    if var == 0.0:
+        return 0.5
+    f = np.fft.rfft(d, 2 * n)
+    rho = np.fft.irfft(f * np.conj(f))[:n] / var
+    tau = 0.5 + np.cumsum(rho[1:])
+    lags = np.arange(1, n)
+    ok = lags >= 5.0 * tau
+    return float(tau[np.argmax(ok)] if ok.any() else tau[-1])
+
+
+def _line_fit(x: Array, y: Array) -> tuple[float, float, float]:
+    """Least-squares slope, intercept and sum of squared residuals."""
+    slope, icpt = np.polyfit(x, y, 1)
+    r = y - (slope * x + icpt)
+    return float(slope), float(icpt), float(r @ r)
+
+
+def _z(num: float, se: float) -> float:
+    """|num| in units of se; 0 for 0/0 (a constant), inf for a non-zero over 0."""
+    return abs(num) / se if se > 0 else (0.0 if num == 0 else math.inf)
+
+
+def stationarity_test(
+    timeseries: Data,
+    *,
+    by: Names = None,
+    columns: Sequence[str] = STATIONARY_COLUMNS,
+    tolerance: float = 2.5,
+    factor: float = 10.0,
+    blocks: int = 5,
+    strain: str = "strain",
+) -> pa.Table:
+    """Whether each group's series is stationary over its strain window.
+
+    The window is split into two halves A and B of equal strain, each into ``blocks`` strain
+    blocks; a mean's standard error is that of its block means. It passes when, for every
+    column,
+
+    - the means of A and B differ by at most ``tolerance`` times sqrt(SE_A² + SE_B²);
+    - the trend over B (the least-squares slope of its block means) is at most ``tolerance``
+      times its standard error, from the scatter of both halves' block means about their own
+      lines;
+
+    and the window is at least ``factor`` times the decorrelation strain (the largest
+    integrated autocorrelation strain of the columns over the window; a drift makes it as long
+    as the window). With the defaults a block is then longer than the decorrelation strain, so
+    that the block means are nearly independent.
+
+    Returns
+    -------
+    pyarrow.Table
+        Per group: ``by...``, ``passed``, ``window`` (the strain spanned), ``n_samples``,
+        ``decorrelation_strain``, ``decorrelated`` and, per column c, ``c_difference`` (|B − A|
+        in its standard error) and ``c_trend`` (B's slope in its standard error).
+    """
+    _check(math.isfinite(tolerance) and tolerance > 0, "tolerance", tolerance, "a finite number > 0")
+    _check(math.isfinite(factor) and factor > 0, "factor", factor, "a finite number > 0")
+    _check(_is_int(blocks) and blocks >= 3, "blocks", blocks, "an integer >= 3 (a trend needs a residual)")
+    _check(len(columns) > 0, "columns", columns, "at least one column name")
+    df = _frame(timeseries, "timeseries")
+    keys = _names(by)
+    _require(df, [*keys, strain, *columns], "timeseries")
+    df = df.select(*keys, strain, *columns).filter(_finite(strain, *columns))
+    rows = []
+    parts = df.sort([*keys, strain]).group_by(keys, maintain_order=True) if keys else [((), df.sort(strain))]
+    for key, part in parts:
+        s = part[strain].to_numpy()
+        where = f"the group {dict(zip(keys, key))}" if keys else "the series"
+        _check(s.size >= 2 * blocks and s[-1] > s[0], "timeseries", f"{s.size} finite samples in {where}",
+               f"at least 2 * blocks = {2 * blocks} samples over a strain window")
+        span = float(s[-1] - s[0])
+        label = np.minimum(np.floor((s - s[0]) / span * 2 * blocks), 2 * blocks - 1).astype(np.int64)
+        counts = np.bincount(label, minlength=2 * blocks)
+        _check(bool(np.all(counts > 0)), "timeseries", f"a block without samples in {where}",
+               f"samples spread over the window (each of its {2 * blocks} blocks holds one)")
+        centres = s[0] + (np.arange(blocks) + 0.5) * span / (2 * blocks)
+        row: dict[str, object] = {**dict(zip(keys, key)), "window": span, "n_samples": int(s.size)}
+        ok, tau = True, 0.0
+        for c in columns:
+            x = part[c].cast(pl.Float64).to_numpy()
+            x = x - x[0]  # exactly 0 for a constant column (fixed φ at constant volume)
+            means = np.bincount(label, weights=x, minlength=2 * blocks) / counts
+            a, b = means[:blocks], means[blocks:]
+            se = math.sqrt((a.var(ddof=1) + b.var(ddof=1)) / blocks)
+            # the slope over B; its error from the scatter of both windows' block means about
+            # their own lines (2 (blocks - 2) degrees of freedom)
+            slope, _, ssr_b = _line_fit(centres, b)
+            ssr_a = _line_fit(centres, a)[2]
+            sxx = float(((centres - centres.mean()) ** 2).sum())
+            se_slope = math.sqrt((ssr_a + ssr_b) / (2 * (blocks - 2)) / sxx)
+            diff, trend = _z(float(b.mean() - a.mean()), se), _z(slope, se_slope)
+            row[f"{c}_difference"], row[f"{c}_trend"] = diff, trend
+            ok = ok and diff <= tolerance and trend <= tolerance
+            tau = max(tau, _integrated_autocorrelation(x) * span / (s.size - 1))
+        row["decorrelation_strain"] = tau
+        row["decorrelated"] = span >= factor * tau
+        row["passed"] = bool(ok and row["decorrelated"])
+        rows.append(row)
+    order = [*keys, "passed", "window", "n_samples", "decorrelation_strain", "decorrelated",
+             *(f"{c}_{t}" for c in columns for t in ("difference", "trend"))]
+    return pl.DataFrame(rows).select(order).with_columns(pl.col("n_samples").cast(pl.Int64)).to_arrow()
 
 
 # ------------------------------------------------------------------------------ reporting

@@ -196,6 +196,7 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
         m = pl.from_arrow(an.correlation_volume_minima(scan(out, "response_forces"), scan(out, "response_velocities"), coll, by=run_keys))
         assert isinstance(m, pl.DataFrame)
         extra.append(m.group_by("p").agg(pl.col("f_min_inside", "h_min_inside").mean(), pl.len().alias("n_response_fields")))
+    extra.append(_recorded_stationarity(ts, run_keys, Sweep.load(out / "sweep.toml").template))
     per_p = _per_pressure(fits, ts, coll, decor, spectra, extra)
     if "omega_star" in per_p.column_names:
         w = pl.from_arrow(per_p.select(["delta_z", "omega_star"])).drop_nulls()
@@ -212,6 +213,24 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
         (adir / f"{name}.md").write_text(an.to_markdown(t) + "\n", encoding="utf-8")
     _figures(out, fdir, fits, per_p, forces, spectra, caption(out, quick))
     return {"per_pressure": per_p, "exponents": table, "fits": pa.concat_tables([f.fit.append_column("quantity", pa.array([k])) for k, f in fits.items()])}
+
+
+def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) -> pl.DataFrame:
+    """Per pressure: ``seeds`` (runs), and whether every run's recorded window passes the
+    stationarity test (``analysis.stationarity_test`` at the scene's tolerance and factor;
+    null where a run has too few samples for it), with ``stationary_runs`` passing."""
+    cols = ["strain", *an.STATIONARY_COLUMNS]
+    ts = ts.filter(pl.all_horizontal([pl.col(c).is_finite() for c in cols]))
+    enough = ts.group_by(run_keys).agg(pl.len() >= 10).filter(pl.col("len")).drop("len")
+    runs = ts.select(run_keys).unique()
+    t = pl.from_arrow(an.stationarity_test(ts.join(enough, on=run_keys), by=run_keys, tolerance=scene.prepare.stationary_tolerance,
+                                           factor=scene.prepare.stationary_factor)) if enough.height else None
+    passed = runs.join(t.select(*run_keys, "passed"), on=run_keys, how="left") if isinstance(t, pl.DataFrame) else runs.with_columns(passed=pl.lit(None, pl.Boolean))
+    return passed.group_by("p").agg(
+        seeds=pl.len().cast(pl.Int64),
+        stationary=pl.when(pl.col("passed").is_null().any()).then(None).otherwise(pl.col("passed").all()),
+        stationary_runs=pl.col("passed").sum().cast(pl.Int64),
+    )
 
 
 def last_snapshots(out: str | Path, last: int = N_SNAPSHOTS) -> dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]]:

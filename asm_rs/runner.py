@@ -6,7 +6,8 @@ Layout of a run folder::
     DIR/status.json             state (running, done, interrupted, failed), strain, error, the
                                 strains it was resumed from
     DIR/checkpoint.npz          the last checkpoint (engine state and table positions)
-    DIR/equilibration.npz       while equilibrating by collisions, its last checkpoint
+    DIR/equilibration.npz       while equilibrating to stationarity or by collisions, its last
+                                checkpoint
     DIR/<table>/part-000000.parquet, part-000001.parquet, ...
 
 A run of a sweep (:mod:`asm_rs.sweeps`) keeps its tables in the sweep's datasets instead,
@@ -161,16 +162,46 @@ class _Progress:
 
 def _status(out: Path, **kw: Any) -> None:
     """Writes status.json; where the run was resumed from is kept: the strains (``resumes``)
-    and, for an equilibration by collisions, its counts (``equilibration_resumes``)."""
+    and, for an equilibration by collisions, its counts (``equilibration_resumes``); so is the
+    outcome of a stationary equilibration (``stationarity``)."""
     try:
         before = json.loads((out / "status.json").read_text())
     except (OSError, ValueError):
         before = {}
     d = {"asm_rs_version": __version__, **kw}
     d.setdefault("resumes", before.get("resumes", []))
-    if "equilibration_resumes" in before:
-        d.setdefault("equilibration_resumes", before["equilibration_resumes"])
+    for key in ("equilibration_resumes", "stationarity"):
+        if key in before:
+            d.setdefault(key, before[key])
     _write_atomic(out / "status.json", lambda p: p.write_text(json.dumps(d, indent=1)))
+
+
+def _state_row(s: Simulation) -> dict[str, pa.Array]:
+    """One row of the timeseries table: the macroscopic state now."""
+    rat = s.rattlers()
+    contacts = s.contacts
+    keep = ~(rat[contacts[:, 0]] | rat[contacts[:, 1]]) if len(contacts) else np.zeros(0, bool)
+    n_rf = int((~rat).sum())
+    z_rf = 2.0 * int(keep.sum()) / n_rf if n_rf else 0.0
+    p = s.pressure
+    return {
+        "strain": pa.array([s.strain]),
+        "pressure": pa.array([p]),
+        "shear_stress": pa.array([s.shear_stress]),
+        "mu": pa.array([s.shear_stress / p if p > 0 else float("nan")]),
+        "phi": pa.array([s.packing_fraction]),
+        "kappa": pa.array([s.dilation_rate]),
+        "z": pa.array([2.0 * len(contacts) / s.n]),
+        "z_rattler_free": pa.array([z_rf]),
+        "delta_z": pa.array([2.0 * s.dim - z_rf if n_rf else None], pa.float64()),
+        "n_rattlers": pa.array([int(rat.sum())], pa.int64()),
+        "vna2": pa.array([float(np.sum(s.nonaffine_velocities**2))]),
+        "n_contacts": pa.array([len(contacts)], pa.int64()),
+        "n_events": pa.array([s.n_events], pa.int64()),
+        "max_overlap": pa.array([s.max_overlap]),
+        "mean_overlap": pa.array([s.mean_overlap]),
+        "max_contact_gap": pa.array([float(np.abs(s.contact_gaps).max()) if len(contacts) else 0.0]),
+    }
 
 
 class _Run:
@@ -315,33 +346,7 @@ class _Run:
             self.tables["response_velocities"].append(pa.table(d))
 
     def _timeseries(self) -> None:
-        s = self.sim
-        rat = s.rattlers()
-        contacts = s.contacts
-        keep = ~(rat[contacts[:, 0]] | rat[contacts[:, 1]]) if len(contacts) else np.zeros(0, bool)
-        n_rf = int((~rat).sum())
-        z_rf = 2.0 * int(keep.sum()) / n_rf if n_rf else 0.0
-        p = s.pressure
-        self.tables["timeseries"].append(
-            pa.table({
-                "strain": [s.strain],
-                "pressure": [p],
-                "shear_stress": [s.shear_stress],
-                "mu": [s.shear_stress / p if p > 0 else float("nan")],
-                "phi": [s.packing_fraction],
-                "kappa": [s.dilation_rate],
-                "z": [2.0 * len(contacts) / s.n],
-                "z_rattler_free": [z_rf],
-                "delta_z": pa.array([2.0 * s.dim - z_rf if n_rf else None], pa.float64()),
-                "n_rattlers": pa.array([int(rat.sum())], pa.int64()),
-                "vna2": [float(np.sum(s.nonaffine_velocities**2))],
-                "n_contacts": pa.array([len(contacts)], pa.int64()),
-                "n_events": pa.array([s.n_events], pa.int64()),
-                "max_overlap": [s.max_overlap],
-                "mean_overlap": [s.mean_overlap],
-                "max_contact_gap": [float(np.abs(s.contact_gaps).max()) if len(contacts) else 0.0],
-            })
-        )
+        self.tables["timeseries"].append(pa.table(_state_row(self.sim)))
 
     def _snapshot(self) -> None:
         s = self.sim
@@ -487,11 +492,106 @@ def _prepare(scene: Scene, out: Path, status: Any, progress: bool, resume: bool)
         save(prep)
         raise
     path.unlink(missing_ok=True)
+    return sim
+
+
+def _hand_over(sim: Simulation, scene: Scene) -> Simulation:
+    """From an equilibration by fixed steps (``prepare.equilibration_integrator``) to the
+    scene's exact events: the projection onto touching and the exact LCP."""
     if scene.exact_events and not sim.exact_events:
-        # prepared by fixed steps (prepare.equilibration_integrator): the hand-over
         sim.to_exact()
         sim.reset_log()
     return sim.set_observe() if sim.exact_events else sim
+
+
+#: samples per window of the stationarity test
+STATIONARY_SAMPLES = 50
+
+
+def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: Any, progress: bool,
+                            meta: dict[str, Any] | None) -> None:
+    """Shears until :func:`analysis.stationarity_test` passes on the last two windows of
+    ``prepare.stationary_window`` (or gives up at ``prepare.stationary_max_strain``), testing
+    after each window. After a failed test the window doubles: a fluctuation slower than the
+    windows, which their autocorrelation cannot see, fails the test as a drift would, and the
+    windows grow until they average it (the stage shears at most about twice its last two
+    windows), while a drift fails at every length. It records the outcome as ``stationarity``
+    in ``status.json``, and with ``run.checkpoint_seconds`` saves ``equilibration.npz`` (the
+    state and the samples) so that a killed stage resumes bit for bit."""
+    import polars as pl
+
+    from .analysis import STATIONARY_COLUMNS, stationarity_test
+
+    pr = scene.prepare
+    if meta is not None:
+        series, window, start, tests = meta["series"], meta["window"], meta["start"], meta["tests"]
+    else:
+        p = scene.ensemble.pressure or sim.pressure
+        window = pr.stationary_window or (5.0 / p if p > 0 else 0.05)
+        series, start, tests = {k: [] for k in ("strain", *STATIONARY_COLUMNS)}, sim.strain, []
+    spacing = (meta or {}).get("spacing", window / STATIONARY_SAMPLES)
+    limit = pr.stationary_max_strain if pr.stationary_max_strain is not None else math.inf
+    wall, last = scene.run.checkpoint_seconds, time.monotonic()
+    sim.set_observe(response_every=0, pre_state_every=0, fields_every=0)
+    hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:st3" kills at the 3rd save
+    saves = 0
+
+    def save() -> None:
+        _save_state(out / "equilibration.npz", sim, {"stage": "stationary", "series": series, "window": window,
+                                                     "spacing": spacing, "start": start, "tests": tests})
+        status(state="equilibrating", stage="stationary", strain=0.0, equilibration_strain=sim.strain - start,
+               window=window, tests=len(tests))
+
+    def record(passed: bool) -> None:
+        # status.json is strict JSON: a z-score over a zero error (inf) is written as null
+        t = {k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in (tests[-1] if tests else {}).items()}
+        status(state="equilibrating", stage="stationary", strain=0.0, equilibration_strain=sim.strain - start,
+               stationarity={"passed": passed, "strain": sim.strain - start, "window": t.get("each_window", window), "tests": len(tests),
+                             "decorrelation_strain": t.get("decorrelation_strain"), "last_test": t})
+
+    def show(final: bool) -> None:
+        if progress:
+            done = sim.strain - start
+            worst = max((v for k, v in (tests[-1] if tests else {}).items() if k.endswith(("_difference", "_trend"))),
+                        default=math.nan)
+            progress_line(min(done / limit, 1.0) if math.isfinite(limit) else 0.0,
+                          f"equilibrating to stationarity: strain {done:.4g}, window {window:.3g}, "
+                          f"{len(tests)} tests, worst {worst:.2f} SE", final)
+
+    try:
+        while True:
+            show(False)
+            if sim.strain - start >= limit:
+                record(False)
+                break
+            sim.run(spacing)
+            sim._sim.event_columns(take=True)  # discarded: no table built
+            sim.canonicalize()
+            row = _state_row(sim)
+            for k in series:
+                series[k].append(float(row[k][0].as_py()))
+            since = sim.strain - start - (tests[-1]["at"] if tests else 0.0)
+            if sim.strain - start >= 2 * window * (1 - 1e-9) and since >= window * (1 - 1e-9):
+                s = np.asarray(series["strain"])
+                recent = s >= s[-1] - 2 * window * (1 + 1e-9)
+                t = stationarity_test(pl.DataFrame({k: np.asarray(v)[recent] for k, v in series.items()}),
+                                      tolerance=pr.stationary_tolerance, factor=pr.stationary_factor).to_pylist()[0]
+                tests.append({**t, "at": sim.strain - start, "each_window": window})
+                if t["passed"]:
+                    record(True)
+                    break
+                window *= 2.0  # the windows grow until they hold the slowest fluctuations
+            if wall is not None and time.monotonic() - last >= wall:
+                save()
+                last, saves = time.monotonic(), saves + 1
+                if hook.startswith("KILL:st") and saves >= int(hook[7:]):
+                    os.kill(os.getpid(), signal.SIGKILL)
+    except KeyboardInterrupt:
+        sim._sim.event_columns(take=True)
+        save()
+        raise
+    show(True)
+    (out / "equilibration.npz").unlink(missing_ok=True)
 
 
 def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: Any, progress: bool = False) -> None:
@@ -507,7 +607,7 @@ def _equilibrate(sim: Simulation, scene: Scene, out: Path, done: int, status: An
 
     def save() -> int:
         done = sim.stats()["collisions"] - c0
-        _save_state(out / "equilibration.npz", sim, {"equilibrated": done})
+        _save_state(out / "equilibration.npz", sim, {"stage": "collisions", "equilibrated": done})
         status(state="equilibrating", strain=0.0, collisions=done)
         return done
 
@@ -658,15 +758,20 @@ def run_scene(
         if resume and (out / "status.json").is_file():
             wall0 = float(json.loads((out / "status.json").read_text()).get("wall_seconds", 0.0))
         try:
+            eq: dict[str, Any] = {}  # where a killed equilibration stopped
             if resume and (out / "equilibration.npz").is_file():
-                sim, meta = _load_checkpoint(out, "equilibration.npz")
-                done = int(meta["equilibrated"])
+                sim, eq = _load_checkpoint(out, "equilibration.npz")
+                eq.setdefault("stage", "collisions")
                 st = json.loads((out / "status.json").read_text())
                 st.pop("wall_seconds", None)
-                status(**{**st, "equilibration_resumes": [*st.get("equilibration_resumes", []), done]})
+                at = eq.get("equilibrated", sim.strain - eq.get("start", 0.0))
+                status(**{**st, "equilibration_resumes": [*st.get("equilibration_resumes", []), at]})
             else:
-                sim, done = _prepare(scene, out, status, progress, resume), 0
-            _equilibrate(sim, scene, out, done, status, progress)
+                sim = _prepare(scene, out, status, progress, resume)
+            if scene.prepare.equilibration == "stationary" and eq.get("stage") != "collisions":
+                _equilibrate_stationary(sim, scene, out, status, progress, eq or None)
+            sim = _hand_over(sim, scene)
+            _equilibrate(sim, scene, out, int(eq.get("equilibrated", 0)), status, progress)
         except KeyboardInterrupt:
             st = json.loads((out / "status.json").read_text())
             st.pop("wall_seconds", None)

@@ -129,10 +129,30 @@ class Prepare:
     #: hard contacts instead of exact events, then the hand-over to exact events (a
     #: projection onto touching and the exact LCP): much cheaper near jamming
     equilibration_integrator: Literal["events", "steps"] = "events"
+    #: "fixed": the strain and collisions above; "stationary": after the strain, sheared on
+    #: until the stationarity test passes (``analysis.stationarity_test`` on φ, the
+    #: rattler-free z, μ and Σ V_na² over the last two windows, 50 samples per window), by
+    #: the equilibration's method, then the hand-over and the collisions above
+    equilibration: Literal["fixed", "stationary"] = "fixed"
+    #: the strain of each window; unset: 5/p (p the target, or at constant volume the
+    #: pressure when the test starts; 0.05 at p = 0). It doubles after every failed test
+    stationary_window: float | None = None
+    #: the means of the two windows, and the trend over the last, within this many standard
+    #: errors (strain blocks)
+    stationary_tolerance: float = 2.5
+    #: the two windows span at least this many decorrelation strains
+    stationary_factor: float = 10.0
+    #: the test gives up after this much strain: the run goes on, and ``status.json`` records
+    #: ``stationarity.passed = false``; unset: no limit
+    stationary_max_strain: float | None = None
 
     _checks = {
         "equilibration_strain": (_nonneg, "a finite number >= 0"),
         "equilibration_collisions": (lambda v: v >= 0, "an integer >= 0"),
+        "stationary_window": (_positive, "a finite number > 0"),
+        "stationary_tolerance": (_positive, "a finite number > 0"),
+        "stationary_factor": (_positive, "a finite number > 0"),
+        "stationary_max_strain": (_positive, "a finite number > 0"),
     }
 
 

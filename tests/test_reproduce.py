@@ -60,6 +60,12 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
         assert row["network_fraction"] == pytest.approx(t["delta_z"].is_not_null().mean(), rel=1e-12)
         assert (t.filter(pl.col("delta_z").is_null())["n_rattlers"] == 128).all()
     assert per_p["network_fraction"][0] < 0.9 and per_p["network_fraction"][-1] == 1.0
+    # each pressure's row says how many runs it pools and whether their recorded windows pass
+    # the stationarity test, the same test applied to the run's timeseries here
+    assert per_p["seeds"].to_list() == [1] * 5
+    for row in per_p.iter_rows(named=True):
+        t = an.stationarity_test(ts.filter(pl.col("p") == row["p"]))["passed"][0].as_py()
+        assert row["stationary"] is t and row["stationary_runs"] == int(t)
     # the gap exponent is of the pairs of network particles (rattlers' gaps left out) in the
     # last snapshots at the top pressure
     s = asm_rs.scan(out, "snapshots").filter(pl.col("p") == 1000.0).collect()

@@ -1,0 +1,148 @@
+"""The stationarity test: on series whose answer is known (stationary noise, a drift, a window
+too short for its correlations), and in the runner on a scene still compacting (it goes on)
+and on a stationary one (it stops), killed and resumed bit for bit."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import polars as pl
+import pytest
+
+import asm_rs
+from asm_rs import analysis as an
+from asm_rs import scene as S
+from asm_rs.errors import InputError
+
+
+def ar1(n: int, tau: float, rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance noise whose autocorrelation decays as exp(-lag / tau) (in samples)."""
+    a = np.exp(-1.0 / tau)
+    e = rng.normal(size=n) * np.sqrt(1 - a * a)
+    x = np.empty(n)
+    x[0] = rng.normal()
+    for i in range(1, n):
+        x[i] = a * x[i - 1] + e[i]
+    return x
+
+
+def series(rng: np.random.Generator, n: int = 500, tau: float = 5.0, drift: float = 0.0) -> pl.DataFrame:
+    s = np.arange(n) * 1e-3
+    return pl.DataFrame({"strain": s, **{c: ar1(n, tau, rng) + drift * s / s[-1] for c in an.STATIONARY_COLUMNS}})
+
+
+def test_stationary_noise_passes_a_drift_fails():
+    """500 samples of correlated noise (τ = 5 samples): 4 columns, each of its two means and its
+    trend within 2.5 SE. Over 100 series most pass (about 70 %: 8 tests at 2.5 SE with 3 to 8
+    degrees of freedom); a drift of 2 noise amplitudes over the window (about 3.6 of its SEs)
+    always fails, on its difference (the trend over the second half alone, from 5 block means,
+    sees it at about 1.5 SE)."""
+    rng = np.random.default_rng(1)
+    calm = [an.stationarity_test(series(rng)).to_pylist()[0] for _ in range(100)]
+    assert 0.55 < np.mean([t["passed"] for t in calm]) < 0.85
+    # the decorrelation strain is the integrated autocorrelation: τ = 5 samples of 1e-3
+    tau = np.median([t["decorrelation_strain"] for t in calm])
+    assert 0.004 < tau < 0.008
+    drift = [an.stationarity_test(series(rng, drift=2.0)).to_pylist()[0] for _ in range(50)]
+    assert not any(t["passed"] for t in drift)
+    assert np.median([t["phi_difference"] for t in drift]) > 3.0
+    assert np.median([t["phi_trend"] for t in drift]) > 1.0
+
+
+def test_a_window_short_for_its_correlations_is_not_decorrelated():
+    """τ = 40 samples over 500: the window is 12 τ, under factor = 20 of them."""
+    t = an.stationarity_test(series(np.random.default_rng(2), tau=40.0), factor=20.0).to_pylist()[0]
+    assert not t["decorrelated"] and not t["passed"] and t["decorrelation_strain"] > 0.02
+
+
+def test_groups_and_constant_columns():
+    rng = np.random.default_rng(3)
+    df = pl.concat([series(rng).with_columns(p=pl.lit(p)) for p in (10.0, 100.0)])
+    df = df.with_columns(phi=pl.lit(0.8))  # constant volume: φ never moves
+    t = an.stationarity_test(df, by="p")
+    assert t["p"].to_pylist() == [10.0, 100.0]
+    assert t["phi_difference"].to_pylist() == [0.0, 0.0] and t["phi_trend"].to_pylist() == [0.0, 0.0]
+    assert t["n_samples"].to_pylist() == [500, 500]
+
+
+@pytest.mark.parametrize(("kw", "field"), [
+    (dict(tolerance=0.0), "tolerance"), (dict(factor=float("nan")), "factor"), (dict(blocks=2), "blocks"),
+    (dict(columns=["phi", "pressure"]), "timeseries column"), (dict(columns=[]), "columns"),
+])
+def test_bad_options_are_named(kw, field):
+    with pytest.raises(InputError, match=f"invalid {field}"):
+        an.stationarity_test(series(np.random.default_rng(4)), **kw)
+
+
+def test_too_few_samples_is_an_error():
+    with pytest.raises(InputError, match="at least 2 \\* blocks = 10 samples"):
+        an.stationarity_test(series(np.random.default_rng(5), n=9))
+
+
+def stationary_scene(**prepare) -> S.Scene:
+    return S.Scene.from_dict({
+        "system": {"dim": 2, "n": 64, "seed": 1},
+        "ensemble": {"kind": "pressure", "pressure": 10.0, "max_compression_rate": 1.0},
+        "prepare": {"equilibration_strain": 0.0, "equilibration": "stationary", "stationary_max_strain": 2.0, **prepare},
+        "run": {"strain": 0.05},
+        "observables": {"timeseries": {"interval": 0.005}, "collisions": {}},
+    })
+
+
+def test_a_stationary_scene_stops_and_records_where(tmp_path):
+    """2D N = 64 at p = 10: the test passes (its windows 5/p = 0.5 strain), the strain is in
+    status.json with the test's numbers, and the run then starts at strain 0."""
+    out = asm_rs.run_scene(stationary_scene(), tmp_path / "s")
+    st = json.loads((out / "status.json").read_text())
+    assert st["state"] == "done"
+    r = st["stationarity"]
+    assert r["passed"] and r["window"] >= 0.5 and r["strain"] == pytest.approx(2 * r["window"], rel=1e-9)
+    assert r["strain"] < 2.0 and r["tests"] >= 1
+    last = r["last_test"]
+    assert last["decorrelated"] and all(last[f"{c}_{k}"] <= 2.5 for c in an.STATIONARY_COLUMNS for k in ("difference", "trend"))
+    ts = pl.read_parquet(out / "timeseries")
+    assert ts["strain"].min() >= 0.0 and ts["strain"].max() == pytest.approx(0.05)
+
+
+def test_a_compacting_scene_goes_on(tmp_path):
+    """2D N = 256 at p = 100 right after a fast compression (rate 10): φ climbs by 0.01 over the
+    next 0.04 strain. Windows of 0.01 never pass; the test gives up at the cap, says so, and the
+    run goes on."""
+    scene = stationary_scene(stationary_window=0.01, stationary_max_strain=0.04).with_changes(
+        system={"n": 256}, ensemble={"pressure": 100.0, "max_compression_rate": 10.0}, run={"strain": 0.002})
+    out = asm_rs.run_scene(scene, tmp_path / "c")
+    st = json.loads((out / "status.json").read_text())
+    r = st["stationarity"]
+    assert st["state"] == "done" and not r["passed"] and r["strain"] >= 0.04 - 1e-12
+    assert r["tests"] >= 1 and r["last_test"]["phi_difference"] > 2.5  # φ rose between the windows
+
+
+def test_bad_stationarity_fields_are_named():
+    for field, value in (("stationary_window", 0.0), ("stationary_tolerance", -1.0), ("stationary_factor", float("inf")),
+                         ("stationary_max_strain", 0.0)):
+        with pytest.raises(InputError, match=f"invalid scene.prepare.{field} = "):
+            stationary_scene(**{field: value})
+    with pytest.raises(InputError, match='invalid scene.prepare.equilibration = .* allowed is "fixed" or "stationary"'):
+        stationary_scene(equilibration="until_done")
+
+
+def test_killed_in_the_stationarity_test_resumes_bit_for_bit(tmp_path):
+    scene = stationary_scene().with_changes(run={"checkpoint_seconds": 1e-9})
+    ref = asm_rs.run_scene(scene, tmp_path / "ref")
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(scene.to_toml())
+    out = tmp_path / "k"
+    env = dict(os.environ, ASM_RS_TEST_SIGNAL_AT="KILL:st40")
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "run", str(scene_file), "--out", str(out)], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == -9
+    st = json.loads((out / "status.json").read_text())
+    assert st["state"] == "equilibrating" and st["stage"] == "stationary" and (out / "equilibration.npz").is_file()
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "run", "--resume", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    a, b = (json.loads((d / "status.json").read_text()) for d in (ref, out))
+    assert b["equilibration_resumes"] and a["stationarity"] == b["stationarity"]
+    for table in ("timeseries", "collisions"):
+        assert pl.read_parquet(ref / table).equals(pl.read_parquet(out / table))
