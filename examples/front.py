@@ -285,11 +285,11 @@ def scaling(args: argparse.Namespace) -> None:
     print(table)
 
 
-def handover_run(job: tuple[int, str, int, float, float, float]) -> dict:
-    seed, how, n, p, equilibration, strain = job
+def handover_run(job: tuple[int, str, int, int, float, float, float]) -> dict:
+    seed, how, dim, n, p, equilibration, strain = job
     t0 = time.perf_counter()
     kw = dict(integrator="steps", accuracy=dict(step=1e-4)) if how == "steps" else {}
-    sim = asm_rs.Simulation.prepare(dim=2, n=n, pressure=p, seed=seed, equilibration_strain=equilibration,
+    sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=p, seed=seed, equilibration_strain=equilibration,
                                     max_compression_rate=1.0, **kw)
     if how == "steps":
         sim.to_exact()
@@ -311,8 +311,8 @@ def handover_run(job: tuple[int, str, int, float, float, float]) -> dict:
 
 def handover(args: argparse.Namespace) -> None:
     p, n = args.pressure, args.n
-    jobs = [(s, how, n, p, args.equilibration, args.strain) for s in args.seeds for how in ("events", "steps")]
-    print(f"handover: 2D N={n} p={p:g}, equilibration {args.equilibration} strain by exact events or by steps "
+    jobs = [(s, how, args.dim, n, p, args.equilibration, args.strain) for s in args.seeds for how in ("events", "steps")]
+    print(f"handover: {args.dim}D N={n} p={p:g}, equilibration {args.equilibration} strain by exact events or by steps "
           f"dγ = 1e-4 then the hand-over; {args.strain} strain of exact events after; seeds {args.seeds}", flush=True)
     with ProcessPoolExecutor(args.jobs) as pool:
         res = list(pool.map(handover_run, jobs))
@@ -329,7 +329,7 @@ def handover(args: argparse.Namespace) -> None:
               f"({t['events'] / t['steps']:.1f}× faster)."]
     table = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"handover_2d_n{n}_p{p:g}.md").write_text(table + "\n")
+    (args.out / f"handover_{args.dim}d_n{n}_p{p:g}.md").write_text(table + "\n")
     print(table)
 
 
