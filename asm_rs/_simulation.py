@@ -38,8 +38,8 @@ Preset = Literal["exact", "balanced", "fast"]
 
 def accuracy_preset(name: Preset) -> Accuracy:
     """The knobs of a named preset: ``"balanced"`` (the default), ``"exact"`` (every tolerance
-    near round-off) or ``"fast"`` (looser event and force tolerances); see the README's
-    accuracy-against-time table for what each costs and changes."""
+    near round-off) or ``"fast"`` (looser event and force tolerances); see docs/accuracy.md
+    for what each costs and changes."""
     return Accuracy(**_asm_rs.accuracy_preset(name))  # type: ignore[typeddict-item]
 
 
@@ -157,13 +157,13 @@ class Simulation:
         ``ensemble="pressure"`` needs ``pressure`` (the target p*). ``accuracy`` is a
         dict of knobs or a preset name (:func:`accuracy_preset`). ``solver`` (or
         ``accuracy["solver"]``) picks how the solves with N are done: ``"pcg"`` (default),
-        ``"reuse"`` or ``"refactor"`` (the default with ``integrator="steps"``; see the README).
+        ``"reuse"`` or ``"refactor"`` (the default with ``integrator="steps"``; see docs/algorithm.md).
 
         ``integrator="steps"`` (or ``accuracy["integrator"]``) integrates by fixed strain
         steps ``accuracy["step"]`` of hard contacts, one LCP a step, instead of exact events;
         ``model="soft"`` with ``stiffness=k`` replaces the hard contacts by harmonic ones
         (force k·overlap), started from this state's overlaps (none: unloaded). Neither
-        locates collisions, so neither has per-collision observables (README, "Three
+        locates collisions, so neither has per-collision observables (docs/accuracy.md, "Three
         methods")."""
         k = _check_model(model, stiffness)
         pos = _float_array(positions, "positions", 2)
@@ -401,7 +401,7 @@ class Simulation:
     @property
     def forces(self) -> npt.NDArray[np.float64]:
         """(N_c,) contact forces (repulsive positive), in the order of :attr:`contacts`. On a
-        singular N (states of self-stress) the minimum-norm ones (README, "Singular N")."""
+        singular N (states of self-stress) the minimum-norm ones (docs/algorithm.md, "Singular N")."""
         return self._sim.forces
 
     @property

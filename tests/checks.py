@@ -19,7 +19,7 @@ import pytest
 import asm_rs
 import dense
 
-OVERLAP_TOL = 1e-9  # [sum of radii]; the engine's projection holds 1e-13 (README)
+OVERLAP_TOL = 1e-9  # [sum of radii]; the engine's projection holds 1e-13 (README, accuracy knobs)
 
 
 def assert_physical(sim: asm_rs.Simulation, *, max_rate: float = 0.1, vtol: float = 1e-8) -> dict:
@@ -52,14 +52,14 @@ def assert_physical(sim: asm_rs.Simulation, *, max_rate: float = 0.1, vtol: floa
     sv = S @ u
     w = sv + gamma + s["kappa"] * r
     # the solves hold w to solver_tol (1e-14) of the terms of that sum, which near jamming
-    # are ~p times larger than w's natural scale |γ| (README, "LCP")
+    # are ~p times larger than w's natural scale |γ| (docs/algorithm.md, "LCP")
     terms = np.abs(sv) + np.abs(gamma) + np.abs(s["kappa"] * r)
     wscale = terms.max(initial=0.0) + 1e-300
     assert np.all(w >= -vtol * wscale), "a touching pair closes"
     assert np.all(np.abs(f * w) <= vtol * wscale * (np.abs(f).max(initial=0.0) + 1e-300))
     if s["ensemble"] == "pressure" and s["kappa"] > -0.999 * max_rate:
         assert s["pressure"] == pytest.approx(s["target_pressure"], rel=1e-8)
-    # on a singular N, the least-norm forces (README, "Singular N"), against a dense basis of
+    # on a singular N, the least-norm forces (docs/algorithm.md, "Singular N"), against a dense basis of
     # the engine's network's states of self-stress
     Sc, _, rc, _ = dense.build_S(R, a, L, off, c)
     Z = dense.free_self_stresses(Sc, rc if s["ensemble"] == "pressure" else None)

@@ -178,7 +178,7 @@ impl Accuracy {
     /// Names of the presets, from the most accurate to the fastest.
     pub const PRESETS: [&'static str; 3] = ["exact", "balanced", "fast"];
 
-    /// A named preset, chosen from the measured front of accuracy against time (README,
+    /// A named preset, chosen from the measured front of accuracy against time (docs/accuracy.md,
     /// "What accuracy costs"): `"balanced"` is the default; `"exact"` tightens every
     /// tolerance to near round-off; `"fast"` loosens the event and force tolerances.
     pub fn preset(name: &str) -> Option<Accuracy> {

@@ -106,7 +106,7 @@ pub struct SolveCounts {
 
 /// METIS nested dissection (`METIS_NodeND`, fixed seed) of the graph of a symmetric pattern
 /// given as its lower triangle in CSC: `order[new] = old`. In 3D it leaves the factor of
-/// $N$ about half as full as AMD (README, Linear algebra). Calls are serialised: METIS keeps state of its
+/// $N$ about half as full as AMD (docs/algorithm.md, Linear algebra). Calls are serialised: METIS keeps state of its
 /// own between the calls of one thread, which concurrent threads must not share.
 pub fn nested_dissection(m: usize, col_ptr: &[usize], row_idx: &[usize]) -> Vec<usize> {
     static METIS: std::sync::Mutex<()> = std::sync::Mutex::new(());

@@ -1,4 +1,4 @@
-//! The latest factor of $N$ made into an exact preconditioner of another contact set (README,
+//! The latest factor of $N$ made into an exact preconditioner of another contact set (docs/algorithm.md,
 //! Linear algebra; Woodbury updates): contacts opened since are eliminated through their columns of the
 //! factor's inverse, contacts new since border it with their rows of N and a Schur
 //! complement.
@@ -14,7 +14,7 @@ const BORDER_MAX: usize = 24;
 const SCHUR_LIMIT: f64 = 1e6;
 
 /// The factor of one contact network made into an exact preconditioner of another, up to the
-/// positions it was computed at (README, Linear algebra: Woodbury updates). Contacts that the factor has
+/// positions it was computed at (docs/algorithm.md, Linear algebra: Woodbury updates). Contacts that the factor has
 /// and the matrix lacks (opened since) are eliminated through their columns of the inverse
 /// (a Schur complement of the factor's inverse); contacts the matrix has beyond the factor
 /// (new since) border it with their rows of the matrix at set-up and the Schur complement
