@@ -536,11 +536,14 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
     hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:st3" kills at the 3rd save
     saves = 0
 
+    def report() -> None:
+        status(state="equilibrating", stage="stationary", strain=0.0, equilibration_strain=sim.strain - start,
+               window=window, tests=len(tests))
+
     def save() -> None:
         _save_state(out / "equilibration.npz", sim, {"stage": "stationary", "series": series, "window": window,
                                                      "spacing": spacing, "start": start, "tests": tests})
-        status(state="equilibrating", stage="stationary", strain=0.0, equilibration_strain=sim.strain - start,
-               window=window, tests=len(tests))
+        report()
 
     def record(passed: bool) -> None:
         # status.json is strict JSON: a z-score over a zero error (inf) is written as null
@@ -558,6 +561,7 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
                           f"equilibrating to stationarity: strain {done:.4g}, window {window:.3g}, "
                           f"{len(tests)} tests, worst {worst:.2f} SE", final)
 
+    report()
     try:
         while True:
             show(False)
@@ -581,6 +585,7 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
                     record(True)
                     break
                 window *= 2.0  # the windows grow until they hold the slowest fluctuations
+                report()
             if wall is not None and time.monotonic() - last >= wall:
                 save()
                 last, saves = time.monotonic(), saves + 1
