@@ -512,12 +512,14 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
                             meta: dict[str, Any] | None) -> None:
     """Shears until :func:`analysis.stationarity_test` passes on the last two windows of
     ``prepare.stationary_window`` (or gives up at ``prepare.stationary_max_strain``), testing
-    after each window. After a failed test the window doubles: a fluctuation slower than the
-    windows, which their autocorrelation cannot see, fails the test as a drift would, and the
-    windows grow until they average it (the stage shears at most about twice its last two
-    windows), while a drift fails at every length. It records the outcome as ``stationarity``
-    in ``status.json``, and with ``run.checkpoint_seconds`` saves ``equilibration.npz`` (the
-    state and the samples) so that a killed stage resumes bit for bit."""
+    after each window. After a failed test the window grows by √2 and the next test comes one
+    (new) window later: a fluctuation slower than the windows, which their autocorrelation
+    cannot see, fails the test as a drift would, and the windows grow until they average it,
+    while the last two windows leave the first ~40 % of the stage (a transient) behind them
+    (doubling would keep the windows over the whole stage, its transient included). A drift
+    fails at every length. It records the outcome as ``stationarity`` in ``status.json``, and
+    with ``run.checkpoint_seconds`` saves ``equilibration.npz`` (the state and the samples) so
+    that a killed stage resumes bit for bit."""
     import polars as pl
 
     from .analysis import STATIONARY_COLUMNS, stationarity_test
@@ -584,7 +586,7 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
                 if t["passed"]:
                     record(True)
                     break
-                window *= 2.0  # the windows grow until they hold the slowest fluctuations
+                window *= math.sqrt(2.0)  # the windows grow until they hold the slowest fluctuations
                 report()
             if wall is not None and time.monotonic() - last >= wall:
                 save()

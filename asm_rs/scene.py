@@ -135,7 +135,7 @@ class Prepare:
     #: the equilibration's method, then the hand-over and the collisions above
     equilibration: Literal["fixed", "stationary"] = "fixed"
     #: the strain of each window; unset: 5/p (p the target, or at constant volume the
-    #: pressure when the test starts; 0.05 at p = 0). It doubles after every failed test
+    #: pressure when the test starts; 0.05 at p = 0). It grows by √2 after every failed test
     stationary_window: float | None = None
     #: the means of the two windows, and the trend over the last, within this many standard
     #: errors (strain blocks)

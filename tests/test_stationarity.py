@@ -98,7 +98,7 @@ def test_a_stationary_scene_stops_and_records_where(tmp_path):
     st = json.loads((out / "status.json").read_text())
     assert st["state"] == "done"
     r = st["stationarity"]
-    assert r["passed"] and r["window"] >= 0.5 and r["strain"] == pytest.approx(2 * r["window"], rel=1e-9)
+    assert r["passed"] and r["window"] >= 0.5 and r["strain"] >= 2 * r["window"] * (1 - 1e-9)
     assert r["strain"] < 2.0 and r["tests"] >= 1
     last = r["last_test"]
     assert last["decorrelated"] and all(last[f"{c}_{k}"] <= 2.5 for c in an.STATIONARY_COLUMNS for k in ("difference", "trend"))
