@@ -8,6 +8,8 @@ Layout of a run folder::
     DIR/checkpoint.npz          the last checkpoint (engine state and table positions)
     DIR/equilibration.npz       while equilibrating to stationarity or by collisions, its last
                                 checkpoint
+    DIR/stationarity.parquet    the samples of a stationary equilibration (strain from its
+                                start, φ, rattler-free z, μ, Σ V_na²)
     DIR/<table>/part-000000.parquet, part-000001.parquet, ...
 
 A run of a sweep (:mod:`asm_rs.sweeps`) keeps its tables in the sweep's datasets instead,
@@ -40,6 +42,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ._asm_rs import _Preparation, __version__
@@ -598,6 +601,10 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
         save()
         raise
     show(True)
+    # the samples the test saw, strain from the stage's start (the equilibration curve)
+    samples = pa.table({k: pa.array(v, pa.float64()) for k, v in series.items()})
+    samples = samples.set_column(0, "strain", pc.subtract(samples["strain"], start))
+    _write_atomic(out / "stationarity.parquet", lambda p: pq.write_table(samples, p))
     (out / "equilibration.npz").unlink(missing_ok=True)
 
 

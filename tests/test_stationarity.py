@@ -104,6 +104,12 @@ def test_a_stationary_scene_stops_and_records_where(tmp_path):
     assert last["decorrelated"] and all(last[f"{c}_{k}"] <= 2.5 for c in an.STATIONARY_COLUMNS for k in ("difference", "trend"))
     ts = pl.read_parquet(out / "timeseries")
     assert ts["strain"].min() >= 0.0 and ts["strain"].max() == pytest.approx(0.05)
+    # the samples the test saw are kept: 50 a window, strain from the stage's start, and the
+    # last test is the same test applied to the last two windows of them
+    eq = pl.read_parquet(out / "stationarity.parquet")
+    assert eq.columns == ["strain", *an.STATIONARY_COLUMNS] and eq["strain"].max() == pytest.approx(r["strain"])
+    again = an.stationarity_test(eq.filter(pl.col("strain") >= r["strain"] - 2 * r["window"] * (1 + 1e-9))).to_pylist()[0]
+    assert again["passed"] and again["mu_difference"] == pytest.approx(last["mu_difference"], rel=1e-12)
 
 
 def test_a_compacting_scene_goes_on(tmp_path):
