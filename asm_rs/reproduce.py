@@ -221,11 +221,14 @@ def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) 
     null where a run has too few samples for it), with ``stationary_runs`` passing."""
     cols = ["strain", *an.STATIONARY_COLUMNS]
     ts = ts.filter(pl.all_horizontal([pl.col(c).is_finite() for c in cols]))
-    enough = ts.group_by(run_keys).agg(pl.len() >= 10).filter(pl.col("len")).drop("len")
     runs = ts.select(run_keys).unique()
-    t = pl.from_arrow(an.stationarity_test(ts.join(enough, on=run_keys), by=run_keys, tolerance=scene.prepare.stationary_tolerance,
-                                           factor=scene.prepare.stationary_factor)) if enough.height else None
-    passed = runs.join(t.select(*run_keys, "passed"), on=run_keys, how="left") if isinstance(t, pl.DataFrame) else runs.with_columns(passed=pl.lit(None, pl.Boolean))
+    passed = runs.with_columns(passed=pl.lit(None, pl.Boolean))
+    enough = ts.group_by(run_keys).agg(pl.len() >= 10).filter(pl.col("len")).drop("len")  # 2 x 5 blocks
+    if enough.height:
+        t = pl.from_arrow(an.stationarity_test(ts.join(enough, on=run_keys), by=run_keys,
+                                               tolerance=scene.prepare.stationary_tolerance, factor=scene.prepare.stationary_factor))
+        assert isinstance(t, pl.DataFrame)
+        passed = runs.join(t.select(*run_keys, "passed"), on=run_keys, how="left")
     return passed.group_by("p").agg(
         seeds=pl.len().cast(pl.Int64),
         stationary=pl.when(pl.col("passed").is_null().any()).then(None).otherwise(pl.col("passed").all()),

@@ -38,9 +38,7 @@ where
     /// skin and what a step of `dt` at the current velocities uses.
     fn neighbours_for(&mut self, dt: f64) {
         let vmax = self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max);
-        let amax = self.radii.iter().cloned().fold(0.0, f64::max);
-        let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
-        let need = 2.0 * dt * (2.0 * vmax + (1.0 + self.kappa.abs()) * r_cut);
+        let need = 2.0 * dt * (2.0 * vmax + (1.0 + self.kappa.abs()) * self.r_cut());
         if !self.nlist.valid || self.skin_budget() < need.max(0.3 * self.acc.skin * self.mean_diameter) {
             self.rebuild_neighbours();
         }
@@ -51,11 +49,8 @@ where
     /// motion against the neighbour list's skin. Fails, leaving the state as it was, when the
     /// step would use more than the skin left (the list could miss a pair): it is too long.
     fn move_by(&mut self, dt: f64, vna: &[Vect<D>], kappa: f64) -> Result<()> {
-        let amax = self.radii.iter().cloned().fold(0.0, f64::max);
-        let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
         let umax = self.nlist.u.iter().zip(vna).map(|(u, v)| (u + v * dt).norm()).fold(0.0, f64::max);
-        let affine = self.nlist.affine + dt * (1.0 + kappa.abs());
-        if 0.9 * self.acc.skin * self.mean_diameter < 2.0 * umax + affine * r_cut {
+        if self.skin_left(umax, self.nlist.affine + dt * (1.0 + kappa.abs())) < 0.0 {
             return Err(AsmError::invalid(
                 "step",
                 dt,
@@ -83,6 +78,7 @@ where
         self.strain += dt;
         self.stats.steps += 1;
         self.wrap_all();
+        let r_cut = self.r_cut();
         if self.bx.length <= 2.0 * r_cut {
             return Err(AsmError::BoxTooSmall { strain: self.strain, length: self.bx.length, min: 2.0 * r_cut });
         }

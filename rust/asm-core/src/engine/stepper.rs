@@ -169,8 +169,7 @@ where
             free0 = self.free_pairs(&self.pos, self.bx, &self.vna, self.kappa);
         }
         let vmax = self.vna.iter().map(|v| v.norm()).fold(0.0, f64::max);
-        let amax = self.radii.iter().cloned().fold(0.0, f64::max);
-        let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
+        let r_cut = self.r_cut();
         let kmax = match self.ensemble {
             Ensemble::Pressure {
                 max_compression_rate,
@@ -328,9 +327,19 @@ where
     /// Part of the skin still unused: pairs outside the list cannot have closed more than this.
     pub(super) fn skin_budget(&self) -> f64 {
         let umax = self.nlist.u.iter().map(|u| u.norm()).fold(0.0, f64::max);
+        self.skin_left(umax, self.nlist.affine)
+    }
+
+    /// The skin left once the particles have moved by up to `umax` non-affinely and the flow by
+    /// `affine` strain since the list was built.
+    pub(super) fn skin_left(&self, umax: f64, affine: f64) -> f64 {
+        0.9 * self.acc.skin * self.mean_diameter - (2.0 * umax + affine * self.r_cut())
+    }
+
+    /// The neighbour list's cutoff: the largest contact distance plus the skin.
+    pub(super) fn r_cut(&self) -> f64 {
         let amax = self.radii.iter().cloned().fold(0.0, f64::max);
-        let r_cut = 2.0 * amax + self.acc.skin * self.mean_diameter;
-        0.9 * self.acc.skin * self.mean_diameter - (2.0 * umax + self.nlist.affine * r_cut)
+        2.0 * amax + self.acc.skin * self.mean_diameter
     }
 }
 
