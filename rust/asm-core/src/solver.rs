@@ -251,36 +251,55 @@ impl NMatrix {
     /// The pattern of $N$ for the contacts `pairs` (particle indices `(i, k)`); no analysis yet.
     pub fn new(pairs: &[(u32, u32)], n_particles: usize) -> Self {
         let m = pairs.len();
-        // incidence: for each particle, the contacts touching it with their sign in S
-        let mut inc: Vec<Vec<(u32, f64)>> = vec![Vec::new(); n_particles];
+        // incidence: for each particle, the contacts touching it (in contact order) with
+        // their sign in S, in one array (`start[p]..start[p + 1]`)
+        let mut start = vec![0usize; n_particles + 1];
+        for &(i, k) in pairs {
+            start[i as usize + 1] += 1;
+            start[k as usize + 1] += 1;
+        }
+        for p in 0..n_particles {
+            start[p + 1] += start[p];
+        }
+        let mut next = start.clone();
+        let mut inc = vec![(0u32, 0.0f64); 2 * m];
         for (c, &(i, k)) in pairs.iter().enumerate() {
-            inc[i as usize].push((c as u32, -1.0));
-            inc[k as usize].push((c as u32, 1.0));
-        }
-        // (col, row, fill) with row >= col; the diagonal comes first in its column
-        let mut trip: Vec<(u32, u32, f64)> = Vec::with_capacity(m * 8);
-        for c in 0..m as u32 {
-            trip.push((c, c, 1.0));
-        }
-        for list in &inc {
-            for (x, &(c1, s1)) in list.iter().enumerate() {
-                for &(c2, s2) in &list[x + 1..] {
-                    let (col, row) = if c1 < c2 { (c1, c2) } else { (c2, c1) };
-                    trip.push((col, row, s1 * s2));
-                }
+            for (p, sign) in [(i, -1.0), (k, 1.0)] {
+                inc[next[p as usize]] = (c as u32, sign);
+                next[p as usize] += 1;
             }
         }
-        trip.sort_unstable_by_key(|t| (t.0, t.1));
-        let mut col_ptr = vec![0usize; m + 1];
-        let mut row_idx = Vec::with_capacity(trip.len());
-        let mut fill = Vec::with_capacity(trip.len());
-        for &(col, row, sign) in &trip {
-            col_ptr[col as usize + 1] += 1;
-            row_idx.push(row as usize);
-            fill.push(Fill { a: col, b: row, sign });
-        }
-        for j in 0..m {
-            col_ptr[j + 1] += col_ptr[j];
+        // column c: the diagonal, then the contacts after c that share i or k, in order (the
+        // two lists share only c itself)
+        let mut col_ptr = Vec::with_capacity(m + 1);
+        let mut row_idx = Vec::with_capacity(m * 8);
+        let mut fill = Vec::with_capacity(m * 8);
+        col_ptr.push(0);
+        for (c, &(i, k)) in pairs.iter().enumerate() {
+            let c32 = c as u32;
+            row_idx.push(c);
+            fill.push(Fill { a: c32, b: c32, sign: 1.0 });
+            let after = |p: u32| {
+                let list = &inc[start[p as usize]..start[p as usize + 1]];
+                &list[list.partition_point(|e| e.0 <= c32)..]
+            };
+            let (mut a, mut b) = (after(i), after(k));
+            // c's own sign is −1 at i and +1 at k
+            while !a.is_empty() || !b.is_empty() {
+                let take_a = b.is_empty() || (!a.is_empty() && a[0].0 < b[0].0);
+                let (row, sign) = if take_a {
+                    let e = a[0];
+                    a = &a[1..];
+                    (e.0, -e.1)
+                } else {
+                    let e = b[0];
+                    b = &b[1..];
+                    (e.0, e.1)
+                };
+                row_idx.push(row as usize);
+                fill.push(Fill { a: c32, b: row, sign });
+            }
+            col_ptr.push(row_idx.len());
         }
         NMatrix {
             pairs: pairs.to_vec(),
@@ -562,6 +581,9 @@ struct Constraint<'a> {
     r: &'a [f64],
     s: f64,
     theta: f64,
+    /// $P^{-1} r'$ for the constraint vector r' of an earlier solve with the same
+    /// preconditioner (empty: none); on return, the one this solve used.
+    pr: Vec<f64>,
 }
 
 /// [`pcg`], or with a constraint `con` (one right-hand side) the projected PCG of Gould,
@@ -571,9 +593,13 @@ struct Constraint<'a> {
 /// $z = P^{-1}g - P^{-1}r\,(r^\top P^{-1} g)/(r^\top P^{-1} r)$ so that the iterates stay on the
 /// constraint, and the stopping residual is $|g - \theta r|$ at the least-squares θ. It costs
 /// one preconditioner pass more than PCG alone (for $P^{-1} r$), and no solve of
-/// $(N + \rho I)^{-1} r$.
+/// $(N + \rho I)^{-1} r$. Given $q = P^{-1} r'$ of a nearby r' (an earlier solve with the same
+/// preconditioner, `con.pr`), it skips that pass: the preconditioner is then
+/// $\Pi P^{-1} \Pi^\top$ with $\Pi = I - q\,r^\top/(r^\top q)$, symmetric, positive on the
+/// constraint's null space and equal to the one above when r' = r, so that CG stays CG and
+/// its iterates feasible; only its quality follows r' − r.
 #[allow(clippy::too_many_arguments)]
-fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol, con: Option<&mut Constraint>, counts: &mut SolveCounts) -> Vec<Option<usize>> {
+fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Option<Border>, bs: &mut [&mut [f64]], x0s: &[Option<&[f64]>], tol: Tol, mut con: Option<&mut Constraint>, counts: &mut SolveCounts) -> Vec<Option<usize>> {
     let m = a.dim();
     let k = bs.len();
     let Some(pmask) = p.factor_mask.as_ref() else {
@@ -689,13 +715,23 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
         rows.axpy(-t, rc, g);
         *theta += t;
     };
-    // the constraint: P⁻¹r, and a feasible start (the guess moved along P⁻¹r onto rᵀx = s)
+    // the constraint: P⁻¹r (or an earlier one's), and a feasible start (the guess moved along
+    // it onto rᵀx = s)
     let mut pr = vec![0.0; m];
     let mut rpr = 0.0;
-    if let Some(cn) = con.as_deref() {
-        let rv = cn.r.to_vec();
-        precond(&[0], std::slice::from_ref(&rv), std::slice::from_mut(&mut pr), counts);
-        rpr = dot(cn.r, &pr);
+    let mut stale = false;
+    if let Some(cn) = con.as_deref_mut() {
+        if cn.pr.len() == m {
+            pr = std::mem::take(&mut cn.pr);
+            (0..m).filter(|&c| !a.active[c]).for_each(|c| pr[c] = 0.0);
+            rpr = dot(cn.r, &pr);
+            stale = rpr > 0.0 && rpr.is_finite();
+        }
+        if !stale {
+            let rv = cn.r.to_vec();
+            precond(&[0], std::slice::from_ref(&rv), std::slice::from_mut(&mut pr), counts);
+            rpr = dot(cn.r, &pr);
+        }
         if !(rpr > 0.0 && rpr.is_finite()) {
             return vec![None];
         }
@@ -714,8 +750,17 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
             out[0] = Some(Some(0));
         }
     }
-    // z ← z − P⁻¹r (rᵀz)/(rᵀP⁻¹r): the preconditioned residual along the constraint
-    let project = |cols: &[usize], z: &mut [Vec<f64>]| {
+    // z ← z − P⁻¹r (rᵀz)/(rᵀP⁻¹r): the preconditioned residual along the constraint; with
+    // an earlier q = P⁻¹r', the residual is first moved to g − r (qᵀg)/(rᵀq) (Πᵀ above)
+    let mut gl = if stale { vec![0.0; m] } else { Vec::new() };
+    let mut precond_projected = |cols: &[usize], g: &[Vec<f64>], z: &mut [Vec<f64>], counts: &mut SolveCounts| {
+        if stale {
+            gl.copy_from_slice(&g[0]);
+            rows.axpy(-dot(&pr, &gl) / rpr, rc, &mut gl);
+            precond(cols, std::slice::from_ref(&gl), z, counts);
+        } else {
+            precond(cols, g, z, counts);
+        }
         if rc.is_empty() {
             return;
         }
@@ -725,8 +770,7 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
         }
     };
     if !cols.is_empty() {
-        precond(&cols, &r, &mut z, counts);
-        project(&cols, &mut z);
+        precond_projected(&cols, &r, &mut z, counts);
     }
     let mut d = z.clone();
     let mut rz: Vec<f64> = (0..k).map(|i| dot(&r[i], &z[i])).collect();
@@ -754,8 +798,7 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
         if cols.is_empty() {
             break;
         }
-        precond(&cols, &r, &mut z, counts);
-        project(&cols, &mut z);
+        precond_projected(&cols, &r, &mut z, counts);
         for &i in &cols {
             let (d, z) = (&mut d[i], &z[i]);
             let rz_new = dot(&r[i], z);
@@ -764,12 +807,15 @@ fn pcg_on(a: &NMatrix, p: &NMatrix, stamp: u64, map: &[usize], border: &mut Opti
             rows.xpby(z, beta, d);
         }
     }
-    if let (Some(cn), Some(Some(it))) = (con, out[0]) {
-        // b − (N + ρI)x = θ r at the least-squares θ
-        cn.theta = theta + dot(cn.r, &r[0]) / rr;
-        if it == 0 {
-            bs[0].copy_from_slice(&x[0]);
+    if let Some(cn) = con {
+        if let Some(Some(it)) = out[0] {
+            // b − (N + ρI)x = θ r at the least-squares θ
+            cn.theta = theta + dot(cn.r, &r[0]) / rr;
+            if it == 0 {
+                bs[0].copy_from_slice(&x[0]);
+            }
         }
+        cn.pr = pr;
     }
     out.into_iter().map(|o| o.flatten()).collect()
 }
@@ -846,6 +892,10 @@ struct Entry {
     /// it is of the current values.
     w: Vec<f64>,
     w_current: bool,
+    /// $P^{-1} r$ of the last constrained PCG on this pattern and mask, and the stamp of the
+    /// factor P it was solved with (see [`pcg_on`]).
+    pr: Vec<f64>,
+    pr_stamp: u64,
     /// Contacts put at the end of an inherited order since the last fresh order.
     appended: usize,
 }
@@ -902,26 +952,15 @@ impl Factors {
     pub fn matrix(&mut self, pairs: &[(u32, u32)], mask: &[bool], normals: &[f64], d: usize, epoch: u64, shift: f64, n_particles: usize) -> usize {
         let j = match self.entries.iter().position(|e| e.m.pairs() == pairs) {
             Some(j) => j,
-            None => {
-                if self.policy == SolverPolicy::Refactor {
-                    self.entries.clear();
-                }
-                if self.entries.len() == CACHE {
-                    // the oldest pattern, unless it holds the latest factor
-                    let keep = self.latest();
-                    let drop = (0..CACHE).find(|&k| Some(k) != keep).unwrap_or(0);
-                    self.entries.remove(drop);
-                    self.border = None;
-                }
-                let m = NMatrix::new(pairs, n_particles);
-                self.entries.push(Entry { m, epoch: u64::MAX, mask: Vec::new(), stamp: 0, w: Vec::new(), w_current: false, appended: 0 });
-                self.entries.len() - 1
-            }
+            None => self.insert(NMatrix::new(pairs, n_particles), u64::MAX, Vec::new()),
         };
         let e = &mut self.entries[j];
         if e.epoch != epoch || e.mask != mask {
-            if self.policy == SolverPolicy::Refactor && e.mask != mask {
-                e.m.forget_symbolic();
+            if e.mask != mask {
+                if self.policy == SolverPolicy::Refactor {
+                    e.m.forget_symbolic();
+                }
+                e.pr.clear();
             }
             e.m.assemble(normals, d, mask, shift);
             e.epoch = epoch;
@@ -930,6 +969,36 @@ impl Factors {
             e.w_current = false;
         }
         j
+    }
+
+    /// A new entry for the matrix `m` (assembled at `epoch` with `mask`, or not yet), in
+    /// place of the oldest pattern when the cache is full.
+    fn insert(&mut self, m: NMatrix, epoch: u64, mask: Vec<bool>) -> usize {
+        if self.policy == SolverPolicy::Refactor {
+            self.entries.clear();
+        }
+        if self.entries.len() == CACHE {
+            // the oldest pattern, unless it holds the latest factor
+            let keep = self.latest();
+            let drop = (0..CACHE).find(|&k| Some(k) != keep).unwrap_or(0);
+            self.entries.remove(drop);
+            self.border = None;
+        }
+        self.entries.push(Entry { m, epoch, mask, stamp: 0, w: Vec::new(), w_current: false, pr: Vec::new(), pr_stamp: 0, appended: 0 });
+        self.entries.len() - 1
+    }
+
+    /// Keeps the matrix `a` of a [`Factors::solve_aside`], assembled at the positions of
+    /// `epoch` with every contact active, as this pattern's matrix if there is none yet and
+    /// `a` holds no factor: the cache then holds what [`Factors::matrix`] would build for it
+    /// (the same values), and the solves that follow on that network build no pattern again.
+    pub fn adopt(&mut self, mut a: NMatrix, epoch: u64) {
+        if a.factor_mask.is_some() || self.entries.iter().any(|e| e.m.pairs() == a.pairs()) {
+            return;
+        }
+        a.aside_border = None;
+        let mask = a.active.clone();
+        self.insert(a, epoch, mask);
     }
 
     fn factorize(&mut self, j: usize) {
@@ -1171,13 +1240,13 @@ impl Factors {
     pub fn solve_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, x0: Option<&[f64]>, tol: Tol) -> f64 {
         if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
             let before = self.counts;
-            if let Some((it, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
-                // the pass for P⁻¹r is this solve's, not the border's set-up
-                self.restart_rule(j, before, &[it + 1], 1);
+            if let Some((it, own, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
+                // the pass for P⁻¹r, if made, is this solve's, not the border's set-up
+                self.restart_rule(j, before, &[it + own], own);
                 return theta;
             }
             if self.refresh(j) {
-                if let Some((_, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
+                if let Some((_, _, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
                     return theta;
                 }
             }
@@ -1189,16 +1258,23 @@ impl Factors {
         theta
     }
 
-    /// [`pcg_on`] with the constraint on matrix `j` and the latest factor: the iterations
-    /// (the preconditioner's pass for $P^{-1} r$ not counted) and θ, or `None` (and `b`
+    /// [`pcg_on`] with the constraint on matrix `j` and the latest factor, from the
+    /// $P^{-1} r$ of its last call when it was of the same factor, pattern and mask: the
+    /// iterations, the passes for $P^{-1} r$ (0 or 1) and θ, or `None` (and `b`
     /// unchanged).
-    fn pcg_latest_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, x0: Option<&[f64]>, tol: Tol) -> Option<(usize, f64)> {
+    fn pcg_latest_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, x0: Option<&[f64]>, tol: Tol) -> Option<(usize, usize, f64)> {
         let k = self.latest()?;
+        let stamp = self.entries[k].stamp;
+        let pr = std::mem::take(&mut self.entries[j].pr);
+        let pr = if self.entries[j].pr_stamp == stamp { pr } else { Vec::new() };
         let (a, p) = (&self.entries[j].m, &self.entries[k].m);
         let map = if j == k { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
-        let mut con = Constraint { r, s, theta: 0.0 };
-        let it = pcg_on(a, p, self.entries[k].stamp, &map, &mut self.border, &mut [b], &[x0], tol, Some(&mut con), &mut self.counts)[0]?;
-        Some((it, con.theta))
+        let reused = pr.len() == a.dim();
+        let mut con = Constraint { r, s, theta: 0.0, pr };
+        let it = pcg_on(a, p, stamp, &map, &mut self.border, &mut [b], &[x0], tol, Some(&mut con), &mut self.counts)[0];
+        self.entries[j].pr = con.pr;
+        self.entries[j].pr_stamp = stamp;
+        Some((it?, !reused as usize, con.theta))
     }
 }
 #[cfg(test)]
@@ -1361,7 +1437,7 @@ mod tests {
         let direct: Vec<f64> = u.iter().zip(&w).map(|(u, w)| u - theta * w).collect();
         let (mut border, mut counts) = (None, SolveCounts::default());
         let mut x = b.clone();
-        let mut con = Constraint { r: &r, s, theta: f64::NAN };
+        let mut con = Constraint { r: &r, s, theta: f64::NAN, pr: Vec::new() };
         let it = pcg_on(&a, &p, 1, &map, &mut border, &mut [&mut x], &[None], Tol::REL, Some(&mut con), &mut counts)[0].unwrap();
         assert!(it > 1, "iterations {it}");
         assert!((dot(&r, &x) - s).abs() < 1e-12 * s, "constraint {} vs {s}", dot(&r, &x));
@@ -1369,6 +1445,22 @@ mod tests {
         let err = x.iter().zip(&direct).map(|(x, d)| (x - d).abs()).fold(0.0, f64::max);
         let scale = direct.iter().fold(0.0f64, |m, d| m.max(d.abs()));
         assert!(err < 1e-10 * scale, "error {err} of {scale}");
+        // the same system for a constraint vector moved by 1e-3, from the P⁻¹r of the solve
+        // above: no pass for P⁻¹r, and the direct solution of the new system
+        let r2: Vec<f64> = r.iter().enumerate().map(|(c, v)| v + 1e-3 * (c as f64).cos()).collect();
+        let mut w2 = r2.clone();
+        a.solve_in_place(&mut w2);
+        let theta2 = (dot(&r2, &u) - s) / dot(&r2, &w2);
+        let direct2: Vec<f64> = u.iter().zip(&w2).map(|(u, w)| u - theta2 * w).collect();
+        let mut x2 = b.clone();
+        let mut con2 = Constraint { r: &r2, s, theta: f64::NAN, pr: std::mem::take(&mut con.pr) };
+        let passes = counts.solves;
+        let it2 = pcg_on(&a, &p, 1, &map, &mut border, &mut [&mut x2], &[None], Tol::REL, Some(&mut con2), &mut counts)[0].unwrap();
+        assert_eq!(counts.solves - passes, it2 as u64, "a pass per iteration, none for P⁻¹r");
+        assert!((dot(&r2, &x2) - s).abs() < 1e-12 * s, "constraint {} vs {s}", dot(&r2, &x2));
+        assert!((con2.theta - theta2).abs() < 1e-10 * theta2.abs(), "θ {} vs {theta2}", con2.theta);
+        let err = x2.iter().zip(&direct2).map(|(x, d)| (x - d).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-10 * scale, "error {err} of {scale} from an earlier P⁻¹r");
     }
 
     #[test]

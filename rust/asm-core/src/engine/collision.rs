@@ -47,6 +47,9 @@ where
             solve(&mut self.lin, &mut aside, &mut r);
             x.iter_mut().zip(&r).for_each(|(x, d)| *x += d);
         }
+        if let Some(a) = aside {
+            self.lin.adopt(a, self.epoch);
+        }
         x
     }
 
