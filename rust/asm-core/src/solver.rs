@@ -982,7 +982,8 @@ impl Factors {
             let keep = self.latest();
             let drop = (0..CACHE).find(|&k| Some(k) != keep).unwrap_or(0);
             self.entries.remove(drop);
-            self.border = None;
+            // the border stays: its solves are of the latest factor, which stays, and the next
+            // border on that factor starts from them
         }
         self.entries.push(Entry { m, epoch, mask, stamp: 0, w: Vec::new(), w_current: false, pr: Vec::new(), pr_stamp: 0, appended: 0 });
         self.entries.len() - 1
