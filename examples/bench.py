@@ -2,7 +2,7 @@
 against the floor, side by side with another build, and the cost per unit strain against N.
 
     python examples/bench.py [--baseline PYTHON] [--strain-b1 0.002] [--strain-3d 0.0001]
-                             [--strain-b2 0.00005] [--policies]
+                             [--strain-b2 0.00005] [--repeat 5] [--policies]
                              [--scaling 256,512,1024,4096,16384] [--prepare-max 1024]
                              [--start compression|near_jamming] [--skip-scaling]
 
@@ -16,9 +16,10 @@ States (read from `rust/asm-core/benches/states/`; missing ones are prepared and
 Every collision computes its response (the default observables). `--baseline PYTHON` runs the
 same measurement in that interpreter, whose `asm_rs` is another build (e.g. the default of an
 earlier commit, installed into its own venv), one after the other in this run, and prints the
-ratio of collisions per second. Work per collision: pairs of triangular solves (PCG
-iterations and the border's set-up included), numeric and symbolic factorisations, and trial
-steps (rejected ones included); beside them the floor, one solve pair and one numeric
+ratio of collisions per second; a state whose runs take under 10 s runs `--repeat` pairs (5),
+each build in turn in its own process, and gives the median of the pairs' ratios. Work per
+collision: pairs of triangular solves (PCG iterations and the border's set-up included),
+numeric and symbolic factorisations, and trial steps (rejected ones included); beside them the floor, one solve pair and one numeric
 factorisation of N on the same state (`Simulation.floor`), and the time of a collision in
 solve pairs. The scaling part prepares (or reads) 2D states at p = 100 for each N up to
 --prepare-max and tiles that one for larger N, shears each by a strain that gives about 600
@@ -31,6 +32,7 @@ import argparse
 import json
 import math
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -128,7 +130,15 @@ def floor(spec: dict) -> dict:
     return simulation(load(spec), spec["p"]).floor()
 
 
-def speed(name: str, spec: dict, baseline: str | None) -> None:
+#: a state whose runs take less than this many seconds is run in several pairs (`--repeat`)
+SHORT_RUN = 10.0
+
+
+def rate(run: dict) -> float:
+    return run["collisions"] / run["wall"]
+
+
+def speed(name: str, spec: dict, baseline: str | None, repeat: int = 1) -> None:
     origin = (f"the recorded N={spec['tiled_from']} state tiled" if spec.get("tiled_from")
               else "the recorded state")
     print(f"{name}: D={spec['dim']} N={spec['n']} p={spec['p']:g}, {spec['strain']} strain from {origin}")
@@ -138,8 +148,16 @@ def speed(name: str, spec: dict, baseline: str | None) -> None:
           f"{fl['numeric_seconds'] * 1e3:.2f} ms (nested dissection {fl['order_seconds'] * 1e3:.1f} ms, "
           f"symbolic {fl['symbolic_seconds'] * 1e3:.2f} ms)")
     runs = [("this build", measure(spec))]
+    ratios = []
     if baseline:
         runs.append(("baseline", measure_with(baseline, spec)))
+        ratios.append(rate(runs[0][1]) / rate(runs[1][1]))
+        # short runs are at the mercy of the machine's speed from one second to the next: more
+        # pairs, each build in turn, and the median of the pairs' ratios
+        if max(r["wall"] for _, r in runs) < SHORT_RUN:
+            for _ in range(repeat - 1):
+                a, b = measure_with(sys.executable, spec), measure_with(baseline, spec)
+                ratios.append(rate(a) / rate(b))
     print(f"  {'build':>10} {'collisions':>10} {'time [s]':>9} {'coll/s':>8} "
           f"{'solve pairs':>11} {'numeric':>8} {'symbolic':>8} {'trials':>7} {'rejected':>8} "
           f"{'time/coll [solve pairs]':>23}")
@@ -152,10 +170,11 @@ def speed(name: str, spec: dict, baseline: str | None) -> None:
               f"{per('symbolic_factorizations'):>8.2f} "
               f"{(w['steps'] + w['rejected_steps']) / c:>7.2f} {per('rejected_steps'):>8.2f} "
               f"{t_coll / fl['solve_pair_seconds']:>23.0f}")
-    if baseline:
-        (_, a), (_, b) = runs
-        ratio = (a["collisions"] / a["wall"]) / (b["collisions"] / b["wall"])
-        print(f"  this build / baseline: {ratio:.2f}x collisions per second")
+    if len(ratios) == 1:
+        print(f"  this build / baseline: {ratios[0]:.2f}x collisions per second")
+    elif ratios:
+        print(f"  this build / baseline: {float(np.median(ratios)):.2f}x collisions per second, median of "
+              f"{len(ratios)} pairs run in turn ({min(ratios):.2f}–{max(ratios):.2f}; the rows above are the first pair)")
 
 
 def policies(name: str, spec: dict) -> None:
@@ -198,6 +217,8 @@ def main() -> None:
     ap.add_argument("--strain-b1", type=float, default=0.002)
     ap.add_argument("--strain-3d", type=float, default=0.0001)
     ap.add_argument("--strain-b2", type=float, default=0.00005)
+    ap.add_argument("--repeat", type=int, default=5,
+                    help=f"pairs of runs, each build in turn, for states whose runs take under {SHORT_RUN:g} s")
     ap.add_argument("--policies", action="store_true", help="also every solver policy of this build")
     ap.add_argument("--scaling", default="256,512,1024,4096,16384")
     ap.add_argument("--prepare-max", type=int, default=1024,
@@ -219,7 +240,7 @@ def main() -> None:
     }
     if not args.skip_speed:
         for name, spec in states.items():
-            speed(name, spec, args.baseline)
+            speed(name, spec, args.baseline, args.repeat)
             if args.policies:
                 policies(name, spec)
     if not args.skip_scaling:

@@ -4,7 +4,7 @@
     python examples/criterion_table.py docs/criterion.txt
 
 Prints one Markdown row per benchmark with the median (criterion's middle estimate) of each
-recorded state, in the order of the docs' columns.
+recorded state, in the order of the docs' columns (states it does not know last, by name).
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ STATES = [
     ("2d_n256_p100_seed1", "2D N=256"),
     ("2d_n512_p100_seed1", "2D N=512"),
     ("2d_n1024_p100_seed1", "B1: 2D N=1024"),
+    ("2d_n1024_p1000_seed1", "2D N=1024 p=1000"),
     ("3d_n256_p100_seed1", "3D N=256 p=100"),
     ("3d_n256_p1000_seed1", "3D N=256 p=1000"),
     ("3d_n2000_p100_seed1", "3D N=2000 p=100"),
@@ -42,10 +43,14 @@ TIME = re.compile(r"^(\S+)/(\S+)\s*\n\s+time:\s+\[\S+ \S+ (\S+) (\S+) \S+ \S+\]"
 def main(path: str) -> None:
     text = Path(path).read_text()
     medians = {(s, b): f"{float(v):.3g} {u}" for s, b, v, u in TIME.findall(text)}
-    print("| | " + " | ".join(label for _, label in STATES) + " |")
-    print("|---|" + "---:|" * len(STATES))
+    # the states of the docs' columns that the run has, then any other it has, by name
+    found = {s for s, _ in medians}
+    states = [(s, label) for s, label in STATES if s in found]
+    states += [(s, s) for s in sorted(found - {s for s, _ in STATES})]
+    print("| | " + " | ".join(label for _, label in states) + " |")
+    print("|---|" + "---:|" * len(states))
     for bench, label in ROWS:
-        cells = [medians.get((s, bench), "–") for s, _ in STATES]
+        cells = [medians.get((s, bench), "–") for s, _ in states]
         print(f"| {label} | " + " | ".join(cells) + " |")
 
 
