@@ -19,11 +19,12 @@ earlier commit, installed into its own venv), one after the other in this run, a
 ratio of collisions per second; a state whose runs take under 10 s runs `--repeat` pairs (5),
 each build in turn in its own process, and gives the median of the pairs' ratios. Work per
 collision: pairs of triangular solves (PCG iterations and the border's set-up included),
-numeric and symbolic factorisations, and trial steps (rejected ones included); beside them the floor, one solve pair and one numeric
-factorisation of N on the same state (`Simulation.floor`), and the time of a collision in
-solve pairs. The scaling part prepares (or reads) 2D states at p = 100 for each N up to
---prepare-max and tiles that one for larger N, shears each by a strain that gives about 600
-collisions, and fits cost per unit strain ∝ N^a.
+numeric and symbolic factorisations, and trial steps (rejected ones included); beside them
+the floor, one solve pair and one numeric factorisation of N on the same state
+(`Simulation.floor`), and the time of a collision in solve pairs. The scaling part prepares
+(or reads) 2D states at p = 100 for each N up to --prepare-max and tiles that one for larger
+N, shears each by a strain that gives about 600 collisions, and fits cost per unit strain
+∝ N^a.
 """
 
 from __future__ import annotations
