@@ -43,6 +43,8 @@ import math
 import multiprocessing
 import os
 import shutil
+import signal
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -254,8 +256,10 @@ def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
     status = _read_json(out / "status.json")
     if status.get("state") == "done":
         return {**status, "skipped": True, "wall_s": 0.0, "rows": _rows(out)}
+    _running.set()
     try:
-        if (out / "checkpoint.npz").is_file() or (out / "equilibration.npz").is_file():
+        prepared = (out / "checkpoint.npz").is_file() or (out / "equilibration.npz").is_file()
+        if prepared or ((out / "preparation.npz").is_file() and status.get("state") != "failed"):
             run_scene(None, out, resume=True)
         else:
             # nothing to resume (a new run, or one that failed while preparing): from scratch
@@ -267,6 +271,10 @@ def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
         if status.get("state") != "failed":
             out.mkdir(parents=True, exist_ok=True)
             _status(out, state="failed", strain=float(status.get("strain", 0.0)), error=f"{type(e).__name__}: {e}")
+    finally:
+        _running.clear()
+        if _driver is not None and os.getppid() != _driver:
+            os._exit(0)
     return {**_read_json(out / "status.json"), "skipped": False, "wall_s": time.perf_counter() - t0, "rows": _rows(out)}
 
 
@@ -425,6 +433,29 @@ def scan(out: str | Path, table: str) -> Any:
 # ---------------------------------------------------------------------- execution backends
 
 
+_driver: int | None = None  # in a local worker: the sweep's driver process
+_running = threading.Event()  # in a worker: a run is in progress
+
+
+def _stop_with_driver() -> None:
+    """Initialises each local worker: once the sweep's driver process is gone (killed, or its
+    batch job ended), the run in progress stops as at Ctrl-C, saving where it is, and the
+    worker exits, instead of running on unseen and perhaps beside the same run of a
+    restarted sweep."""
+    global _driver
+    _driver = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == _driver:
+            time.sleep(0.5)
+        if _running.is_set():
+            os.kill(os.getpid(), signal.SIGINT)  # _run_one exits once the run has saved
+        else:
+            os._exit(0)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 class _Local:
     """Local worker processes (spawned: no state shared with the driver)."""
 
@@ -433,7 +464,7 @@ class _Local:
         self.pool = self._new()
 
     def _new(self) -> cf.ProcessPoolExecutor:
-        return cf.ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"))
+        return cf.ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"), initializer=_stop_with_driver)
 
     def submit(self, fn: Any, *args: Any) -> cf.Future[Any]:
         return self.pool.submit(fn, *args)

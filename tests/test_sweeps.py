@@ -6,6 +6,8 @@ import json
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pandas as pd
 import polars as pl
@@ -125,6 +127,61 @@ def test_cli_sweep_with_workers_killed_halfway(tmp_path, reference):
     assert "runs 4/4 done" in r.stderr  # the progress line
     r = subprocess.run(cmd + ["-q"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and r.stdout == ""
+
+
+def _workers_of(pid):
+    """The live worker processes that ``pid`` spawned (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == pid and b"spawn_main" in cmdline:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid):
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_killed_sweep_stops_its_workers_and_resumes(tmp_path):
+    """The sweep's driver is killed (SIGTERM, as a batch system ends a job): its worker stops
+    the run in progress as at Ctrl-C, saving where it is, and exits, instead of running on
+    unseen; the sweep run again resumes that run from where it stopped."""
+    scene = TEMPLATE.with_changes(run={"strain": 3.0, "checkpoint_every": 1.0})
+    (tmp_path / "template.toml").write_text(scene.to_toml())
+    (tmp_path / "sweep.toml").write_text('scene = "template.toml"\n[vary]\nseed = [1]\n')
+    cmd = [sys.executable, "-m", "asm_rs", "sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "s"), "--processes", "1", "-q"]
+    status = tmp_path / "s" / "runs" / "seed=1" / "status.json"
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    while not (status.is_file() and '"running"' in status.read_text()):
+        assert driver.poll() is None
+        assert time.monotonic() - t0 < 120
+        time.sleep(0.02)
+    workers = _workers_of(driver.pid)
+    assert len(workers) == 1
+    driver.terminate()
+    driver.wait(timeout=30)
+    t0 = time.monotonic()
+    while any(_alive(w) for w in workers):
+        assert time.monotonic() - t0 < 30, "the worker runs on without its driver"
+        time.sleep(0.1)
+    st = json.loads(status.read_text())
+    assert st["state"] == "interrupted" and 0.0 < st["strain"] < 3.0
+    stopped = st["strain"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    st = json.loads(status.read_text())
+    assert st["state"] == "done" and st["strain"] == pytest.approx(3.0)
+    assert st["resumes"] == [pytest.approx(stopped)]
 
 
 def test_dask_local_cluster_with_a_failing_run_and_a_killed_worker(tmp_path, reference):
