@@ -3,6 +3,7 @@ the per-pressure table, the exponent table beside the seed's predictions, the fi
 
 import importlib.util
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -119,3 +120,50 @@ def test_seed_checks_agree_with_the_reproduction(quick, tmp_path):
                         "--out", str(tmp_path / "checks.md")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "| delta_z ~ p |" in (tmp_path / "checks.md").read_text()
+
+
+def _example(name):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "examples" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_finite_size_table_of_a_reproduction(quick, tmp_path):
+    # examples/finite_size.py: a reproduced sweep's rows are its per-pressure means, θ at its
+    # top pressure is reproduce's; against itself recorded as a larger N it is "bulk" at 0 SE
+    out, _ = quick
+    fs = _example("finite_size")
+    per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
+    per_p.write_csv(tmp_path / "per_pressure.csv")
+    t = fs.finite_size([str(out), f"256={tmp_path / 'per_pressure.csv'}"])
+    small = t.filter(pl.col("n") == 128).sort("p")
+    assert small.height == per_p.height and t.filter(pl.col("n") == 256).height == per_p.height
+    for q in fs.QUANTITIES:
+        assert small[q].to_list() == per_p.sort("p")[q].to_list()
+        assert small[f"{q}_vs_largest"].to_list() == [0.0] * small.height
+    assert set(small["regime"]) == {"bulk"} and set(t.filter(pl.col("n") == 256)["regime"]) == {"largest N"}
+    ex = pl.read_csv(out / "analysis" / "exponents.csv").filter(pl.col("quantity") == "theta")
+    assert small["theta"][-1] == pytest.approx(ex["measured"][0], rel=1e-12)
+    assert small["seeds"].to_list() == per_p.sort("p")["seeds"].to_list()
+    r = subprocess.run([sys.executable, str(Path(__file__).parents[1] / "examples" / "finite_size.py"), str(out),
+                        f"256={tmp_path / 'per_pressure.csv'}", "--out", str(tmp_path / "fs")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "fs.png").stat().st_size > 0 and "| 128 | 10 |" in (tmp_path / "fs.md").read_text()
+
+
+def test_finite_size_marks_a_response_cut_off_by_the_box(tmp_path):
+    # two recorded tables: at p = 1000 the small N's Ω_c lies 5 combined SE below the large
+    # N's (finite size), at p = 100 1 SE (bulk); δz's distance is its own
+    fs = _example("finite_size")
+    cols = {"delta_z": [0.5, 0.2], "omega_v": [3.0, 9.0], "f_coll": [10.0, 60.0]}
+    base = {"p": [100.0, 1000.0], **cols, **{f"{q}_sem": [0.01, 0.01] for q in cols}}
+    se = 2.0 / math.sqrt(2.0)  # combined: 2
+    pl.DataFrame({**base, "omega_c": [20.0, 40.0], "omega_c_sem": [se, se]}).write_csv(tmp_path / "small.csv")
+    pl.DataFrame({**base, "omega_c": [22.0, 50.0], "omega_c_sem": [se, se], "delta_z": [0.52, 0.2]}).write_csv(tmp_path / "large.csv")
+    t = fs.finite_size([f"500={tmp_path / 'small.csv'}", f"8000={tmp_path / 'large.csv'}"]).filter(pl.col("n") == 500).sort("p")
+    assert t["omega_c_vs_largest"].to_list() == [pytest.approx(-1.0), pytest.approx(-5.0)]
+    assert t["regime"].to_list() == ["bulk", "finite size"]
+    assert t["delta_z_vs_largest"][0] == pytest.approx(-0.02 / math.sqrt(2e-4))
+    assert t["omega_c_over_n"].to_list() == [pytest.approx(0.04), pytest.approx(0.08)]
+    assert t["stationary"].to_list() == [None, None] and t["theta"].to_list() == [None, None]

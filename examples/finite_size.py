@@ -1,0 +1,164 @@
+"""How the seed's observables move with N: one system reproduced at several N.
+
+    asm-rs reproduce examples/sweeps/finite_size_3d.toml --out runs/finite_size_3d   # N = 500
+    python examples/finite_size.py runs/finite_size_3d runs/seed_3d [--out docs/seed_3d/finite_size]
+
+Each argument is the folder of a reproduced sweep (``asm-rs reproduce``; its
+``analysis/per_pressure.parquet``) of one N, its template's ``system.n``; a recorded
+``per_pressure.csv`` is taken as ``N=PATH`` (θ then from nowhere). Per N and pressure:
+
+- the runs (``seeds``) and whether every recorded window passes the stationarity test
+  (``stationary``, as ``reproduce`` marks it; empty for a table without it);
+- δz, Ω_c, Ω_v and f_coll, each with its standard error over strain blocks and seeds;
+- θ of P(f/p) over the last snapshots of the first run, rattler-free contacts, as
+  ``reproduce`` fits it at its top pressure;
+- Ω_c/N, and for each quantity its distance from the largest N's value in combined
+  standard errors. The seed predicts Ω_c ~ 1/δz in the bulk; a ``regime`` of
+  ``finite size`` marks a pressure where Ω_c at this N falls short of the largest N's by
+  more than 3 of them (the response is cut off by the box), ``bulk`` where it does not.
+
+Writes ``OUT.csv``, ``OUT.md`` and ``OUT.png`` (each quantity against N, one line per p).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from asm_rs import analysis as an
+from asm_rs.reproduce import analyse, last_snapshots
+from asm_rs.sweeps import Sweep
+
+QUANTITIES = ("delta_z", "omega_c", "omega_v", "f_coll")
+#: Ω_c short of the largest N's by more than this many combined standard errors: finite size
+CUT_OFF = 3.0
+
+
+def theta_per_pressure(out: Path) -> pl.DataFrame:
+    """θ with its interval at each pressure, from the rattler-free contacts of the last
+    snapshots of the first run there."""
+    rows = []
+    for p, frames in last_snapshots(out).items():
+        f = []
+        for s, c in frames:
+            pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
+            pairs = c.select("i", "k").to_numpy()
+            rat = an.rattlers(len(pos), pairs, pos.shape[1])
+            f.append(c["force"].to_numpy()[~(rat[pairs[:, 0]] | rat[pairs[:, 1]])] / p)
+        forces = np.concatenate(f) if f else np.empty(0)
+        if np.count_nonzero(forces > 0) >= 60:
+            t = an.small_force_exponent(forces).to_pylist()[0]
+            rows.append({"p": p, "theta": t["exponent"], "theta_low": t["exponent_low"], "theta_high": t["exponent_high"]})
+    schema = {"p": pl.Float64, "theta": pl.Float64, "theta_low": pl.Float64, "theta_high": pl.Float64}
+    return pl.DataFrame(rows, schema=schema)
+
+
+def one_n(source: str) -> pl.DataFrame:
+    """The rows of one N: a reproduced sweep's folder, or ``N=PATH`` of a per_pressure.csv."""
+    if "=" in source and source.endswith(".csv"):
+        n, path = source.split("=", 1)
+        per_p, theta = pl.read_csv(path), None
+        n_particles = int(n)
+    else:
+        out = Path(source)
+        if not (out / "analysis" / "per_pressure.parquet").is_file():
+            analyse(out)
+        per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
+        n_particles = Sweep.load(out / "sweep.toml").template.system.n
+        theta = theta_per_pressure(out)
+    keep = ["p", *(c for q in QUANTITIES for c in (q, f"{q}_sem"))]
+    for col, dtype in (("seeds", pl.Int64), ("stationary", pl.Boolean)):
+        if col in per_p.columns:
+            keep.append(col)
+        else:
+            per_p = per_p.with_columns(pl.lit(1 if col == "seeds" else None, dtype=dtype).alias(col))
+            keep.append(col)
+    rows = per_p.select(keep).with_columns(pl.lit(n_particles).alias("n"), pl.col("p").cast(pl.Float64))
+    if theta is not None and theta.height:
+        rows = rows.join(theta, on="p", how="left")
+    else:
+        rows = rows.with_columns(*(pl.lit(None, dtype=pl.Float64).alias(c) for c in ("theta", "theta_low", "theta_high")))
+    return rows
+
+
+def finite_size(sources: list[str]) -> pl.DataFrame:
+    """Every N's rows, with Ω_c/N, the distance of each quantity from the largest N's at the
+    same pressure (in combined standard errors) and the regime."""
+    t = pl.concat([one_n(s) for s in sources], how="diagonal_relaxed").sort("p", "n")
+    ref = t.filter(pl.col("n") == pl.col("n").max().over("p")).select(
+        "p", *(pl.col(c).alias(f"{c}_ref") for q in QUANTITIES for c in (q, f"{q}_sem")))
+    t = t.join(ref, on="p", how="left")
+    dist = [((pl.col(q) - pl.col(f"{q}_ref")) / (pl.col(f"{q}_sem") ** 2 + pl.col(f"{q}_sem_ref") ** 2).sqrt()).alias(f"{q}_vs_largest")
+            for q in QUANTITIES]
+    t = t.with_columns(*dist, omega_c_over_n=pl.col("omega_c") / pl.col("n"))
+    largest = pl.col("n") == pl.col("n").max().over("p")
+    t = t.with_columns(regime=pl.when(largest).then(pl.lit("largest N"))
+                       .when(pl.col("omega_c_vs_largest") < -CUT_OFF).then(pl.lit("finite size"))
+                       .otherwise(pl.lit("bulk")))
+    first = ["n", "p", "seeds", "stationary", "regime", "omega_c_over_n"]
+    rest = [c for q in QUANTITIES for c in (q, f"{q}_sem", f"{q}_vs_largest")] + ["theta", "theta_low", "theta_high"]
+    return t.select(first + rest)
+
+
+def to_markdown(t: pl.DataFrame) -> str:
+    def pm(v: float | None, e: float | None) -> str:
+        if v is None or not math.isfinite(v):
+            return "–"
+        return f"{v:.4g} ± {e:.2g}" if e is not None and math.isfinite(e) else f"{v:.4g}"
+
+    head = ["N", "p", "seeds", "stationary", "regime", "Ω_c/N", "δz", "Ω_c", "Ω_v", "f_coll", "θ [95 %]", "vs largest N [SE]: δz, Ω_c, Ω_v, f_coll"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in t.iter_rows(named=True):
+        st = "–" if r["stationary"] is None else ("yes" if r["stationary"] else "no")
+        th = "–" if r["theta"] is None else f"{r['theta']:.2f} [{r['theta_low']:.2f}, {r['theta_high']:.2f}]"
+        vs = "–" if r["regime"] == "largest N" else ", ".join(f"{r[f'{q}_vs_largest']:+.1f}" for q in QUANTITIES)
+        lines.append("| " + " | ".join([str(r["n"]), f"{r['p']:g}", str(r["seeds"]), st, r["regime"], f"{r['omega_c_over_n']:.3g}",
+                                          *(pm(r[q], r[f"{q}_sem"]) for q in QUANTITIES), th, vs]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(t: pl.DataFrame, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {"delta_z": "δz", "omega_c": "Ω_c", "omega_v": "Ω_v", "f_coll": "f_coll", "theta": "θ"}
+    fig, axes = plt.subplots(1, len(labels), figsize=(3.2 * len(labels), 3.0), constrained_layout=True)
+    for ax, (q, name) in zip(axes, labels.items()):
+        for (p,), part in t.sort("n").group_by(["p"], maintain_order=True):
+            part = part.filter(pl.col(q).is_not_null())
+            if part.height == 0:
+                continue
+            err = part[f"{q}_sem"] if q != "theta" else [part["theta"] - part["theta_low"], part["theta_high"] - part["theta"]]
+            ax.errorbar(part["n"], part[q], yerr=err, marker="o", capsize=2, label=f"p = {p:g}")
+        ax.set_xscale("log")
+        if q != "theta":
+            ax.set_yscale("log")
+        ax.set_xlabel("N")
+        ax.set_title(name)
+    axes[0].legend(fontsize=7)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sources", nargs="+", help="reproduced sweep folders (one N each), or N=PATH of a per_pressure.csv")
+    ap.add_argument("--out", default="finite_size", help="path of the outputs, without suffix (default: finite_size)")
+    a = ap.parse_args()
+    t = finite_size(a.sources)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t.write_csv(out.with_suffix(".csv"))
+    out.with_suffix(".md").write_text(to_markdown(t), encoding="utf-8")
+    figure(t, out.with_suffix(".png"))
+    print(to_markdown(t))
+
+
+if __name__ == "__main__":
+    main()
