@@ -536,9 +536,12 @@ class _Progress:
         # each run's part done: of its strain, or of its collisions if it asks for a number
         # (then with those of an equilibration by collisions)
         parts = 0.0
+        stationary: list[float] = []  # the strain of each run equilibrating until stationary
         for r in self.runs:
             st = results.get(r.path) or _read_json(self.out / "runs" / r.path / "status.json")
             state = st.get("state")
+            if state == "equilibrating" and st.get("stage") == "stationary":
+                stationary.append(float(st.get("equilibration_strain", 0.0)))
             part = 1.0 if state in ("done", "failed") else min(float(st.get("strain", 0.0)) / r.scene.run.strain, 1.0)
             if r.scene.run.collisions and state in ("equilibrating", "running"):
                 eq = r.scene.prepare.equilibration_collisions or 0
@@ -551,4 +554,9 @@ class _Progress:
         wall = now - self.t0
         eta = wall * (1 - frac) / (frac - self.frac0) if frac > self.frac0 else math.inf
         text = f"runs {done}/{len(self.runs)} done, {failed} failed | {100 * frac:.0f} % | {mmss(wall)}, eta {mmss(eta)}"
+        if stationary:
+            # their length is not known in advance: the part done counts none of it
+            lo, hi = min(stationary), max(stationary)
+            at = f"{lo:.3g}" if lo == hi else f"{lo:.3g}-{hi:.3g}"
+            text += f" | {len(stationary)} equilibrating to stationarity, at {at} strain"
         progress_line(frac, text, final)

@@ -293,3 +293,8 @@ def test_progress_counts_equilibration_and_run_collisions(tmp_path, capsys):
     _Progress(tmp_path, runs, True).update({}, final=True)
     # (1 + 50/400 + 300/400 + 0) / 4 runs
     assert "runs 0/4 done, 0 failed | 47 % |" in capsys.readouterr().err
+    # a stationary equilibration shows its strain so far (its end is not known in advance)
+    st = {"state": "equilibrating", "stage": "stationary", "strain": 0.0, "equilibration_strain": 0.274, "tests": 3}
+    (tmp_path / "runs" / runs[3].path / "status.json").write_text(json.dumps(st))
+    _Progress(tmp_path, runs, True).update({}, final=True)
+    assert "| 1 equilibrating to stationarity, at 0.274 strain" in capsys.readouterr().err
