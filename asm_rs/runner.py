@@ -541,9 +541,13 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
     hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:st3" kills at the 3rd save
     saves = 0
 
+    def last_test() -> dict[str, Any]:
+        # status.json is strict JSON: a z-score over a zero error (inf) is written as null
+        return {k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in (tests[-1] if tests else {}).items()}
+
     def report() -> None:
         status(state="equilibrating", stage="stationary", strain=0.0, equilibration_strain=sim.strain - start,
-               window=window, tests=len(tests))
+               window=window, tests=len(tests), last_test=last_test())
 
     def save() -> None:
         _save_state(out / "equilibration.npz", sim, {"stage": "stationary", "series": series, "window": window,
@@ -551,8 +555,7 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
         report()
 
     def record(passed: bool) -> None:
-        # status.json is strict JSON: a z-score over a zero error (inf) is written as null
-        t = {k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in (tests[-1] if tests else {}).items()}
+        t = last_test()
         status(state="equilibrating", stage="stationary", strain=0.0, equilibration_strain=sim.strain - start,
                stationarity={"passed": passed, "strain": sim.strain - start, "window": t.get("each_window", window), "tests": len(tests),
                              "decorrelation_strain": t.get("decorrelation_strain"), "last_test": t})

@@ -135,17 +135,20 @@ def test_bad_stationarity_fields_are_named():
 
 
 def test_killed_in_the_stationarity_test_resumes_bit_for_bit(tmp_path):
-    scene = stationary_scene().with_changes(run={"checkpoint_seconds": 1e-9})
+    """Killed after a failed test (windows of 0.1 strain are too short for the correlations
+    at p = 10): status.json shows that test, and the run resumes bit for bit."""
+    scene = stationary_scene(stationary_window=0.1).with_changes(run={"checkpoint_seconds": 1e-9})
     ref = asm_rs.run_scene(scene, tmp_path / "ref")
     scene_file = tmp_path / "scene.toml"
     scene_file.write_text(scene.to_toml())
     out = tmp_path / "k"
-    env = dict(os.environ, ASM_RS_TEST_SIGNAL_AT="KILL:st40")
+    env = dict(os.environ, ASM_RS_TEST_SIGNAL_AT="KILL:st150")  # a save per sample, 50 a window
     r = subprocess.run([sys.executable, "-m", "asm_rs", "run", str(scene_file), "--out", str(out)], env=env,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == -9
     st = json.loads((out / "status.json").read_text())
     assert st["state"] == "equilibrating" and st["stage"] == "stationary" and (out / "equilibration.npz").is_file()
+    assert st["tests"] >= 1 and st["last_test"]["passed"] is False and st["last_test"]["at"] <= st["equilibration_strain"]
     r = subprocess.run([sys.executable, "-m", "asm_rs", "run", "--resume", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     a, b = (json.loads((d / "status.json").read_text()) for d in (ref, out))
