@@ -470,7 +470,8 @@ def _prepare(scene: Scene, out: Path, status: Any, progress: bool, resume: bool)
     else:
         status(state="preparing", stage="start", strain=0.0)
         if progress:
-            sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n}: random start ...\n")
+            start = "random start" if scene.prepare.start_from is None else f"from {scene.prepare.start_from}"
+            sys.stderr.write(f"preparing {scene.system.dim}D N = {scene.system.n}: {start} ...\n")
         sim, prep = _start_from(scene, out / scene.prepare.start_from) if scene.prepare.start_from is not None else _start_random(scene)
     wall, last = scene.run.checkpoint_seconds, time.monotonic()
     hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:prep3" kills at the 3rd save

@@ -232,11 +232,12 @@ def test_engine_error_mid_run_keeps_what_was_written(tmp_path, monkeypatch):
     assert "singular" in pl.read_parquet(out / "collisions").columns
 
 
-def test_ladder_of_pressures_starts_from_the_previous_run(full_run, tmp_path):
+def test_ladder_of_pressures_starts_from_the_previous_run(full_run, tmp_path, capsys):
     """prepare.start_from: a run at p = 100 from the end of the p = 10 run (same system)."""
     scene = SCENE.with_changes(ensemble={"pressure": 100.0}, run={"strain": 0.05},
                                prepare={"start_from": str(full_run.resolve()), "equilibration_strain": 0.05})
-    out = asm_rs.run_scene(scene, tmp_path / "p100")
+    out = asm_rs.run_scene(scene, tmp_path / "p100", progress=True)
+    assert f"preparing 2D N = {SCENE.system.n}: from {full_run.resolve()} ..." in capsys.readouterr().err
     ts = pl.read_parquet(out / "timeseries")
     assert ts["strain"][0] == 0.0 and np.allclose(ts["pressure"], 100.0, rtol=1e-8)
     # the start: the p = 10 run's final state, compressed (its φ is below the new one's)
