@@ -91,9 +91,24 @@ def _summary(d: dict[str, object]) -> str:
         f"asm_rs {st.get('asm_rs_version', '?')}",
         "tables:",
     ]
+    if st.get("state") == "equilibrating" and st.get("stage") == "stationary":
+        lines[1] = (f"state: equilibrating until stationary, at strain {float(st.get('equilibration_strain', 0.0)):.4g} "  # type: ignore[arg-type]
+                    f"of the stage, window {float(st.get('window', 0.0)):.3g}, {st.get('tests', 0)} tests{_worst(st.get('last_test'))}")  # type: ignore[arg-type]
+    elif isinstance(st.get("stationarity"), dict):
+        t: dict[str, object] = st["stationarity"]  # type: ignore[assignment]
+        verdict = "stationary after" if t.get("passed") else "not stationary at the cap,"
+        lines.insert(2, f"equilibration: {verdict} {float(t.get('strain', 0.0)):.4g} strain ({t.get('tests')} tests{_worst(t.get('last_test'))})")  # type: ignore[arg-type]
     rows: dict[str, int] = d["rows"]  # type: ignore[assignment]
     lines += [f"  {name:<22} {n:>10} rows" for name, n in rows.items()]
     return "\n".join(lines)
+
+
+def _worst(test: object) -> str:
+    """The last stationarity test's largest difference or trend, in its standard errors."""
+    if not isinstance(test, dict):
+        return ""
+    z = [(v, k) for k, v in test.items() if k.endswith(("_difference", "_trend")) and isinstance(v, float)]
+    return f"; the last's worst: {max(z)[1]} {max(z)[0]:.2f} SE" if z else ""
 
 
 _quiet = False

@@ -102,6 +102,11 @@ def test_a_stationary_scene_stops_and_records_where(tmp_path):
     assert r["strain"] < 2.0 and r["tests"] >= 1
     last = r["last_test"]
     assert last["decorrelated"] and all(last[f"{c}_{k}"] <= 2.5 for c in an.STATIONARY_COLUMNS for k in ("difference", "trend"))
+    from asm_rs.cli import _summary
+
+    worst = max((last[f"{c}_{k}"], f"{c}_{k}") for c in an.STATIONARY_COLUMNS for k in ("difference", "trend"))
+    assert (f"equilibration: stationary after {r['strain']:.4g} strain ({r['tests']} tests; the last's worst: "
+            f"{worst[1]} {worst[0]:.2f} SE)") in _summary(asm_rs.runner.info(out))
     ts = pl.read_parquet(out / "timeseries")
     assert ts["strain"].min() >= 0.0 and ts["strain"].max() == pytest.approx(0.05)
     # the samples the test saw are kept: 50 a window, strain from the stage's start, and the
@@ -149,6 +154,8 @@ def test_killed_in_the_stationarity_test_resumes_bit_for_bit(tmp_path):
     st = json.loads((out / "status.json").read_text())
     assert st["state"] == "equilibrating" and st["stage"] == "stationary" and (out / "equilibration.npz").is_file()
     assert st["tests"] >= 1 and st["last_test"]["passed"] is False and st["last_test"]["at"] <= st["equilibration_strain"]
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "info", str(out)], capture_output=True, text=True, timeout=60)
+    assert f"equilibrating until stationary, at strain {st['equilibration_strain']:.4g} of the stage" in r.stdout, r.stdout
     r = subprocess.run([sys.executable, "-m", "asm_rs", "run", "--resume", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     a, b = (json.loads((d / "status.json").read_text()) for d in (ref, out))
