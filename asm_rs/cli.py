@@ -86,7 +86,8 @@ def _summary(d: dict[str, object]) -> str:
         (f"state: {st.get('state', 'unknown')} while preparing ({st.get('stage', 'start')}, at strain "
          f"{float(st.get('strain', 0.0)):.6g} of the preparation)"  # type: ignore[arg-type]
          if "preparing" in (st.get("state"), st.get("phase")) else
-         f"state: {st.get('state', 'unknown')} at strain {float(st.get('strain', 0.0)):.6g} of {r.strain:g}")  # type: ignore[arg-type]
+         f"state: {st.get('state', 'unknown')} at strain {float(st.get('strain', 0.0)):.6g} of {r.strain:g}"  # type: ignore[arg-type]
+         + (f", {st['collisions']} of {r.collisions} collisions" if r.collisions and "collisions" in st else ""))
         + (f"  ({st['error']})" if "error" in st else ""),
         f"asm_rs {st.get('asm_rs_version', '?')}",
         "tables:",

@@ -189,6 +189,15 @@ def test_interrupted_run_resumes_bit_for_bit(full_run, tmp_path, sig):
             assert np.array_equal(a[key].view(np.int64), b[key].view(np.int64)), key
 
 
+def test_info_of_a_run_that_ends_at_a_number_of_collisions():
+    from asm_rs.cli import _summary
+
+    scene = SCENE.with_changes(run={"strain": 1.0, "collisions": 20000})
+    text = _summary({"scene": scene, "status": {"state": "done", "strain": 0.2116, "collisions": 20004}, "rows": {}})
+    assert "state: done at strain 0.2116 of 1, 20004 of 20000 collisions" in text
+    assert "collisions" not in _summary({"scene": SCENE, "status": {"state": "done", "strain": 0.1, "collisions": 5}, "rows": {}})
+
+
 def test_cli_info_and_refusals(full_run, tmp_path):
     r = cli("info", str(full_run))
     assert r.returncode == 0
