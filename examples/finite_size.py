@@ -8,7 +8,7 @@ Each argument is the folder of a reproduced sweep (``asm-rs reproduce``; its
 ``per_pressure.csv`` is taken as ``N=PATH`` (θ then from nowhere). Per N and pressure:
 
 - the runs (``seeds``) and whether every recorded window passes the stationarity test
-  (``stationary``, as ``reproduce`` marks it; empty for a table without it);
+  (``stationary``, as ``reproduce`` marks it; both empty for a table without them);
 - δz, Ω_c, Ω_v and f_coll, each with its standard error over strain blocks and seeds;
 - θ of P(f/p) over the last snapshots of the first run, rattler-free contacts, as
   ``reproduce`` fits it at its top pressure;
@@ -70,14 +70,10 @@ def one_n(source: str) -> pl.DataFrame:
         per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
         n_particles = Sweep.load(out / "sweep.toml").template.system.n
         theta = theta_per_pressure(out)
-    keep = ["p", *(c for q in QUANTITIES for c in (q, f"{q}_sem"))]
     for col, dtype in (("seeds", pl.Int64), ("stationary", pl.Boolean)):
-        if col in per_p.columns:
-            keep.append(col)
-        else:
-            per_p = per_p.with_columns(pl.lit(1 if col == "seeds" else None, dtype=dtype).alias(col))
-            keep.append(col)
-    rows = per_p.select(keep).with_columns(pl.lit(n_particles).alias("n"), pl.col("p").cast(pl.Float64))
+        if col not in per_p.columns:  # a table from before the stationarity test: unknown
+            per_p = per_p.with_columns(pl.lit(None, dtype=dtype).alias(col))
+    rows = per_p.select("p", *(c for q in QUANTITIES for c in (q, f"{q}_sem")), "seeds", "stationary").with_columns(pl.lit(n_particles).alias("n"), pl.col("p").cast(pl.Float64))
     if theta is not None and theta.height:
         rows = rows.join(theta, on="p", how="left")
     else:
@@ -114,9 +110,10 @@ def to_markdown(t: pl.DataFrame) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.iter_rows(named=True):
         st = "–" if r["stationary"] is None else ("yes" if r["stationary"] else "no")
+        seeds = "–" if r["seeds"] is None else str(r["seeds"])
         th = "–" if r["theta"] is None else f"{r['theta']:.2f} [{r['theta_low']:.2f}, {r['theta_high']:.2f}]"
         vs = "–" if r["regime"] == "largest N" else ", ".join(f"{r[f'{q}_vs_largest']:+.1f}" for q in QUANTITIES)
-        lines.append("| " + " | ".join([str(r["n"]), f"{r['p']:g}", str(r["seeds"]), st, r["regime"], f"{r['omega_c_over_n']:.3g}",
+        lines.append("| " + " | ".join([str(r["n"]), f"{r['p']:g}", seeds, st, r["regime"], f"{r['omega_c_over_n']:.3g}",
                                           *(pm(r[q], r[f"{q}_sem"]) for q in QUANTITIES), th, vs]) + " |")
     return "\n".join(lines) + "\n"
 

@@ -166,4 +166,4 @@ def test_finite_size_marks_a_response_cut_off_by_the_box(tmp_path):
     assert t["regime"].to_list() == ["bulk", "finite size"]
     assert t["delta_z_vs_largest"][0] == pytest.approx(-0.02 / math.sqrt(2e-4))
     assert t["omega_c_over_n"].to_list() == [pytest.approx(0.04), pytest.approx(0.08)]
-    assert t["stationary"].to_list() == [None, None] and t["theta"].to_list() == [None, None]
+    assert t["stationary"].to_list() == t["seeds"].to_list() == t["theta"].to_list() == [None, None]
