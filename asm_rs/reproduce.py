@@ -32,7 +32,7 @@ from .errors import InputError
 from .scene import Scene
 from .sweeps import Sweep, scan, sweep
 
-__all__ = ["QUICK", "analyse", "last_snapshots", "reproduce"]
+__all__ = ["QUICK", "analyse", "last_snapshots", "network", "reproduce"]
 
 #: The quick mode: a 2D ladder of the seed's pressures, N = 128 (about a minute here).
 QUICK: dict[str, Any] = {
@@ -165,12 +165,10 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
         # whole packing can be rattlers); P(f/p) and the gaps pool them, D(ω) is the newest's
         f_parts, h_parts = [], []
         for s, c in frames:
-            pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
-            pairs = c.select("i", "k").to_numpy()
-            rat = an.rattlers(len(pos), pairs, pos.shape[1])
-            keep = ~(rat[pairs[:, 0]] | rat[pairs[:, 1]])
-            if keep.sum() < 10:
+            net = network(s, c)
+            if net is None:
                 continue
+            pos, pairs, rat, keep = net
             L, off = float(s["box_length"][0]), float(s["lees_edwards_offset"][0])
             f_parts.append(c["force"].to_numpy()[keep] / p)
             if p not in spectra:
@@ -234,6 +232,17 @@ def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) 
         stationary=pl.when(pl.col("passed").is_null().any()).then(None).otherwise(pl.col("passed").all()),
         stationary_runs=pl.col("passed").sum().cast(pl.Int64),
     )
+
+
+def network(s: pl.DataFrame, c: pl.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """A snapshot's rattler-free network: positions, contact pairs, the rattlers (per
+    particle) and the contacts between network particles (per contact); ``None`` where fewer
+    than 10 such contacts are left (at low p the whole packing can be rattlers)."""
+    pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
+    pairs = c.select("i", "k").to_numpy()
+    rat = an.rattlers(len(pos), pairs, pos.shape[1])
+    keep = ~(rat[pairs[:, 0]] | rat[pairs[:, 1]])
+    return None if keep.sum() < 10 else (pos, pairs, rat, keep)
 
 
 def last_snapshots(out: str | Path, last: int = N_SNAPSHOTS) -> dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]]:

@@ -30,7 +30,7 @@ import numpy as np
 import polars as pl
 
 from asm_rs import analysis as an
-from asm_rs.reproduce import analyse, last_snapshots
+from asm_rs.reproduce import analyse, last_snapshots, network
 from asm_rs.sweeps import Sweep
 
 QUANTITIES = ("delta_z", "omega_c", "omega_v", "f_coll")
@@ -40,15 +40,10 @@ CUT_OFF = 3.0
 
 def theta_per_pressure(out: Path) -> pl.DataFrame:
     """θ with its interval at each pressure, from the rattler-free contacts of the last
-    snapshots of the first run there."""
+    snapshots of the first run there (those that keep a network, as ``reproduce`` pools them)."""
     rows = []
     for p, frames in last_snapshots(out).items():
-        f = []
-        for s, c in frames:
-            pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
-            pairs = c.select("i", "k").to_numpy()
-            rat = an.rattlers(len(pos), pairs, pos.shape[1])
-            f.append(c["force"].to_numpy()[~(rat[pairs[:, 0]] | rat[pairs[:, 1]])] / p)
+        f = [c["force"].to_numpy()[net[3]] / p for s, c in frames if (net := network(s, c)) is not None]
         forces = np.concatenate(f) if f else np.empty(0)
         if np.count_nonzero(forces > 0) >= 60:
             t = an.small_force_exponent(forces).to_pylist()[0]

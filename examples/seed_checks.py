@@ -31,7 +31,7 @@ import pyarrow as pa
 
 import asm_rs
 from asm_rs import analysis as an
-from asm_rs.reproduce import N_SNAPSHOTS, last_snapshots
+from asm_rs.reproduce import N_SNAPSHOTS, last_snapshots, network
 
 #: (y, x) pairs of per-pressure columns, under the exponent table's keys
 LOCAL = {
@@ -140,12 +140,10 @@ def window_exponents(out: Path) -> tuple[pa.Table, pa.Table]:
     for p, frames in sorted(last_snapshots(out).items()):
         forces, unbuckled, gaps_all, gaps_net = [], [], [], []
         for s, c in frames:
-            pos = s.select([a for a in ("x", "y", "z") if a in s.columns]).to_numpy()
-            pairs = c.select("i", "k").to_numpy()
-            rat = an.rattlers(len(pos), pairs, pos.shape[1])
-            keep = ~(rat[pairs[:, 0]] | rat[pairs[:, 1]])
-            if keep.sum() < 10:
-                continue  # no rattler-free network
+            net = network(s, c)
+            if net is None:
+                continue
+            pos, pairs, rat, keep = net
             forces.append(c["force"].to_numpy()[keep])
             # bucklers: network particles with exactly D + 1 contacts
             buckler = np.bincount(pairs[keep].ravel(), minlength=len(pos)) == pos.shape[1] + 1
