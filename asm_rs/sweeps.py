@@ -444,6 +444,9 @@ def _stop_with_driver() -> None:
     restarted sweep."""
     global _driver
     _driver = os.getppid()
+    # a driver started in the background by a script (`asm-rs sweep ... &`, nohup) passes
+    # SIGINT ignored to its workers, and an ignored SIGINT would not stop the run
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def watch() -> None:
         while os.getppid() == _driver:

@@ -4,6 +4,7 @@ go on; runs killed halfway resume bit for bit; a finished sweep is skipped."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -151,18 +152,27 @@ def _alive(pid):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_killed_sweep_stops_its_workers_and_resumes(tmp_path):
-    """The sweep's driver is killed (SIGTERM, as a batch system ends a job): its worker stops
-    the run in progress as at Ctrl-C, saving where it is, and exits, instead of running on
-    unseen; the sweep run again resumes that run from where it stopped."""
-    scene = TEMPLATE.with_changes(run={"strain": 3.0, "checkpoint_every": 1.0})
+@pytest.mark.parametrize("phase", ["running", "equilibrating"])
+def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase):
+    """The sweep's driver is killed (SIGTERM, as a batch system ends a job) while its run
+    runs, or while it equilibrates to stationarity: its worker stops the run as at Ctrl-C,
+    saving where it is, and exits, instead of running on unseen; the sweep run again resumes
+    that run from where it stopped. The driver starts with SIGINT ignored, as
+    `asm-rs sweep ... &` from a script or under `nohup` leaves it and its workers."""
+    if phase == "running":
+        scene = TEMPLATE.with_changes(run={"strain": 3.0, "checkpoint_every": 1.0})
+    else:  # a test that cannot pass (tolerance 1e-9 SE) equilibrates to its strain limit
+        scene = TEMPLATE.with_changes(prepare={"equilibration": "stationary", "stationary_window": 0.02,
+                                               "stationary_tolerance": 1e-9, "stationary_max_strain": 6.0},
+                                      run={"checkpoint_seconds": 0.5})
     (tmp_path / "template.toml").write_text(scene.to_toml())
     (tmp_path / "sweep.toml").write_text('scene = "template.toml"\n[vary]\nseed = [1]\n')
     cmd = [sys.executable, "-m", "asm_rs", "sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "s"), "--processes", "1", "-q"]
     status = tmp_path / "s" / "runs" / "seed=1" / "status.json"
-    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     t0 = time.monotonic()
-    while not (status.is_file() and '"running"' in status.read_text()):
+    while not (status.is_file() and f'"{phase}"' in status.read_text()):
         assert driver.poll() is None
         assert time.monotonic() - t0 < 120
         time.sleep(0.02)
@@ -171,17 +181,25 @@ def test_killed_sweep_stops_its_workers_and_resumes(tmp_path):
     driver.terminate()
     driver.wait(timeout=30)
     t0 = time.monotonic()
-    while any(_alive(w) for w in workers):
-        assert time.monotonic() - t0 < 30, "the worker runs on without its driver"
+    while any(_alive(w) for w in workers):  # the equilibration alone would take ~15 s
+        assert time.monotonic() - t0 < 10, "the worker runs on without its driver"
         time.sleep(0.1)
     st = json.loads(status.read_text())
-    assert st["state"] == "interrupted" and 0.0 < st["strain"] < 3.0
-    stopped = st["strain"]
+    assert st["state"] == "interrupted"
+    if phase == "running":
+        assert 0.0 < st["strain"] < 3.0
+    else:
+        assert st["phase"] == "equilibrating" and 0.0 < st["equilibration_strain"] < 6.0
+    stopped = st["strain"] if phase == "running" else st["equilibration_strain"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     st = json.loads(status.read_text())
-    assert st["state"] == "done" and st["strain"] == pytest.approx(3.0)
-    assert st["resumes"] == [pytest.approx(stopped)]
+    assert st["state"] == "done"
+    if phase == "running":
+        assert st["strain"] == pytest.approx(3.0) and st["resumes"] == [pytest.approx(stopped)]
+    else:
+        assert st["stationarity"]["passed"] is False and st["stationarity"]["strain"] >= 6.0
+        assert st["equilibration_resumes"] == [pytest.approx(stopped, abs=0.02)]
 
 
 def test_dask_local_cluster_with_a_failing_run_and_a_killed_worker(tmp_path, reference):
