@@ -540,13 +540,15 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
     wall, last = scene.run.checkpoint_seconds, time.monotonic()
     sim.set_observe(response_every=0, pre_state_every=0, fields_every=0)
     hook = os.environ.get("ASM_RS_TEST_SIGNAL_AT", "")  # test hook: "KILL:st3" kills at the 3rd save
-    saves = 0
+    saves, reported = 0, 0.0
 
     def last_test() -> dict[str, Any]:
         # status.json is strict JSON: a z-score over a zero error (inf) is written as null
         return {k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in (tests[-1] if tests else {}).items()}
 
     def report() -> None:
+        nonlocal reported
+        reported = time.monotonic()
         status(state="equilibrating", stage="stationary", strain=0.0, equilibration_strain=sim.strain - start,
                window=window, tests=len(tests), last_test=last_test())
 
@@ -583,6 +585,8 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
             row = _state_row(sim)
             for k in series:
                 series[k].append(float(row[k][0].as_py()))
+            if time.monotonic() - reported >= 30.0:  # the strain for `asm-rs info` and the sweep's line
+                report()
             since = sim.strain - start - (tests[-1]["at"] if tests else 0.0)
             if sim.strain - start >= 2 * window * (1 - 1e-9) and since >= window * (1 - 1e-9):
                 s = np.asarray(series["strain"])
@@ -676,8 +680,8 @@ def _start_random(scene: Scene) -> tuple[Simulation, _Preparation]:
 
 
 def _start_from(scene: Scene, src: Path) -> tuple[Simulation, _Preparation]:
-    """The final state of the run in ``src`` at this scene's accuracy, and its way to this
-    scene's pressure."""
+    """The final state of the run in ``src`` at this scene's accuracy (by fixed steps with
+    ``prepare.equilibration_integrator = "steps"``), and its way to this scene's pressure."""
     where = f"scene.prepare.start_from = {scene.prepare.start_from!r}"
     status = json.loads((src / "status.json").read_text()) if (src / "status.json").is_file() else {}
     if status.get("state") != "done" or not (src / "checkpoint.npz").is_file():
@@ -690,7 +694,9 @@ def _start_from(scene: Scene, src: Path) -> tuple[Simulation, _Preparation]:
         raise InputError(f"invalid {where}: allowed only at constant pressure (scene.ensemble.kind = \"pressure\")")
     sim, _ = _load_checkpoint(src)
     state = sim.save_state()
-    acc = vars(scene.accuracy)
+    acc = dict(vars(scene.accuracy))
+    if scene.prepare.equilibration_integrator == "steps":  # as from random: _hand_over ends it
+        acc["integrator"] = "steps"
     state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol", "trajectory_tol", "step")]
     state["solver"] = acc["solver"] or ("refactor" if acc["integrator"] == "steps" else "pcg")
     state["integrator"] = acc["integrator"]

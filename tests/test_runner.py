@@ -264,6 +264,22 @@ def test_ladder_of_pressures_starts_from_the_previous_run(full_run, tmp_path, ca
         sim.prepare_from(pressure=10.0)
 
 
+def test_ladder_rung_equilibrates_by_steps_when_asked(full_run, tmp_path):
+    """prepare.start_from with equilibration_integrator = "steps": the rung is compressed and
+    equilibrated by fixed steps (not exact events), then handed over to exact events."""
+    from asm_rs.runner import _start_from
+
+    scene = SCENE.with_changes(ensemble={"pressure": 100.0}, run={"strain": 0.02},
+                               prepare={"start_from": str(full_run.resolve()), "equilibration_strain": 0.02,
+                                        "equilibration_integrator": "steps"})
+    sim, _ = _start_from(scene, full_run.resolve())
+    assert not sim.exact_events
+    out = asm_rs.run_scene(scene, tmp_path / "p100")
+    coll, ts = pl.read_parquet(out / "collisions"), pl.read_parquet(out / "timeseries")
+    assert len(coll) > 0 and coll["omega_c"].is_finite().all()
+    assert (ts["max_overlap"] < 1e-12).all() and np.allclose(ts["pressure"], 100.0, rtol=1e-8)
+
+
 def test_run_ends_at_a_number_of_collisions(tmp_path):
     scene = SCENE.with_changes(run={"strain": 1.0, "collisions": 50, "checkpoint_every": 0.02})
     out = asm_rs.run_scene(scene, tmp_path / "c")
