@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -83,7 +84,7 @@ def _summary(d: dict[str, object]) -> str:
     target = f"p* = {e.pressure:g}" if e.kind == "pressure" else f"phi = {e.phi:g}"
     lines = [
         f"scene: {s.dim}D, N = {s.n}, {s.sizes} (ratio {s.size_ratio:g}), seed {s.seed}, {target}",
-        (f"state: {st.get('state', 'unknown')} while preparing ({st.get('stage', 'start')}, at strain "
+        (f"state: {st.get('state', 'unknown')}{'' if st.get('state') == 'preparing' else ' while preparing'} ({st.get('stage', 'start')}, at strain "
          f"{float(st.get('strain', 0.0)):.6g} of the preparation)"  # type: ignore[arg-type]
          if "preparing" in (st.get("state"), st.get("phase")) else
          f"state: {st.get('state', 'unknown')} at strain {float(st.get('strain', 0.0)):.6g} of {r.strain:g}"  # type: ignore[arg-type]
@@ -147,10 +148,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = ap.parse_args(argv)
     _quiet = bool(getattr(a, "quiet", False))
     try:
-        return int(a.func(a))
+        code = int(a.func(a))
+        sys.stdout.flush()  # here, so that a closed pipe is caught below
+        return code
     except AsmError as e:
         sys.stderr.write(f"asm-rs: {type(e).__name__}: {e}\n")
         return 1
+    except BrokenPipeError:  # `asm-rs info DIR | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -196,12 +196,21 @@ def test_info_of_a_run_that_ends_at_a_number_of_collisions():
     text = _summary({"scene": scene, "status": {"state": "done", "strain": 0.2116, "collisions": 20004}, "rows": {}})
     assert "state: done at strain 0.2116 of 1, 20004 of 20000 collisions" in text
     assert "collisions" not in _summary({"scene": SCENE, "status": {"state": "done", "strain": 0.1, "collisions": 5}, "rows": {}})
+    text = _summary({"scene": SCENE, "status": {"state": "preparing", "stage": "compress", "strain": 0.5}, "rows": {}})
+    assert "state: preparing (compress, at strain 0.5 of the preparation)" in text
+    text = _summary({"scene": SCENE, "status": {"state": "interrupted", "phase": "preparing", "strain": 0.5}, "rows": {}})
+    assert "state: interrupted while preparing (start, at strain 0.5" in text
 
 
 def test_cli_info_and_refusals(full_run, tmp_path):
     r = cli("info", str(full_run))
     assert r.returncode == 0
     assert "state: done" in r.stdout and "collisions" in r.stdout and "p* = 10" in r.stdout
+    # `asm-rs info DIR | head -0`: a reader that closes the pipe first gets no traceback
+    p = subprocess.Popen([sys.executable, "-m", "asm_rs", "info", str(full_run)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()
+    with p.stderr:
+        assert p.wait(timeout=60) == 0 and p.stderr.read() == b""
     r = cli("run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "x"))
     assert r.returncode == 1 and "InputError" in r.stderr and "scene path" in r.stderr
     r = cli("run", "--resume", str(full_run), "-q")
