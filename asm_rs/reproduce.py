@@ -18,6 +18,7 @@ seeds. Singular collisions (no linear response) drop out of the response observa
 from __future__ import annotations
 
 import csv
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -195,6 +196,7 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
         assert isinstance(m, pl.DataFrame)
         extra.append(m.group_by("p").agg(pl.col("f_min_inside", "h_min_inside").mean(), pl.len().alias("n_response_fields")))
     extra.append(_recorded_stationarity(ts, run_keys, Sweep.load(out / "sweep.toml").template))
+    extra.append(_run_costs(out))
     per_p = _per_pressure(fits, ts, coll, decor, spectra, extra)
     if "omega_star" in per_p.column_names:
         w = pl.from_arrow(per_p.select(["delta_z", "omega_star"])).drop_nulls()
@@ -232,6 +234,26 @@ def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) 
         stationary=pl.when(pl.col("passed").is_null().any()).then(None).otherwise(pl.col("passed").all()),
         stationary_runs=pl.col("passed").sum().cast(pl.Int64),
     )
+
+
+def _run_costs(out: Path) -> pl.DataFrame:
+    """Per pressure, from each run's ``status.json``: ``core_hours`` (the wall time of its runs,
+    summed; one core each), ``wall_hours_max`` (its longest run) and, for stationary
+    equilibrations, the strain at which the test passed (``stationary_strain``, the mean over
+    the runs that passed, and ``stationary_strain_max``; null where none did)."""
+    import json
+
+    rows = []
+    for r in Sweep.load(out / "sweep.toml").runs():
+        path = out / "runs" / r.path / "status.json"
+        st = json.loads(path.read_text()) if path.is_file() else {}
+        t = st.get("stationarity") if isinstance(st.get("stationarity"), dict) else {}
+        rows.append({"p": float(r.scene.ensemble.pressure or math.nan), "wall": float(st.get("wall_seconds", math.nan)),
+                     "passed_at": float(t["strain"]) if t.get("passed") else None})
+    df = pl.DataFrame(rows, schema={"p": pl.Float64, "wall": pl.Float64, "passed_at": pl.Float64})
+    return df.group_by("p").agg(
+        core_hours=pl.col("wall").sum() / 3600, wall_hours_max=pl.col("wall").max() / 3600,
+        stationary_strain=pl.col("passed_at").mean(), stationary_strain_max=pl.col("passed_at").max())
 
 
 def network(s: pl.DataFrame, c: pl.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:

@@ -14,7 +14,7 @@ import pytest
 
 import asm_rs
 from asm_rs import analysis as an
-from asm_rs.reproduce import N_SNAPSHOTS, reproduce
+from asm_rs.reproduce import N_SNAPSHOTS, QUICK, reproduce
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +67,12 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     for row in per_p.iter_rows(named=True):
         t = an.stationarity_test(ts.filter(pl.col("p") == row["p"]))["passed"][0].as_py()
         assert row["stationary"] is t and row["stationary_runs"] == int(t)
+    # and what its runs cost: their wall time from each run's status.json (summed, and the
+    # longest); the quick runs equilibrate by strain, so no stationarity strain
+    for row in per_p.iter_rows(named=True):
+        st = json.loads((out / "runs" / f"seed=1/p={row['p']!r}" / "status.json").read_text())
+        assert row["core_hours"] == pytest.approx(st["wall_seconds"] / 3600, rel=1e-12) == row["wall_hours_max"]
+        assert row["stationary_strain"] is None and row["stationary_strain_max"] is None
     # the gap exponent is of the pairs of network particles (rattlers' gaps left out) in the
     # last snapshots at the top pressure
     s = asm_rs.scan(out, "snapshots").filter(pl.col("p") == 1000.0).collect()
@@ -167,3 +173,21 @@ def test_finite_size_marks_a_response_cut_off_by_the_box(tmp_path):
     assert t["delta_z_vs_largest"][0] == pytest.approx(-0.02 / math.sqrt(2e-4))
     assert t["omega_c_over_n"].to_list() == [pytest.approx(0.04), pytest.approx(0.08)]
     assert t["stationary"].to_list() == t["seeds"].to_list() == t["theta"].to_list() == [None, None]
+
+
+def test_run_costs_per_pressure(tmp_path):
+    """Per pressure: the runs' wall time summed (core-hours) and the longest, and the mean and
+    largest strain at which their stationarity test passed, over the runs that passed."""
+    from asm_rs.reproduce import _run_costs
+
+    (tmp_path / "t.toml").write_text(asm_rs.Scene.from_dict(QUICK["template"]).to_toml())
+    (tmp_path / "sweep.toml").write_text('scene = "t.toml"\n[vary]\nseed = [1, 2]\np = [10.0, 100.0]\n')
+    status = {(1, 10.0): (3600.0, {"passed": True, "strain": 0.5}), (2, 10.0): (7200.0, {"passed": True, "strain": 0.7}),
+              (1, 100.0): (1800.0, {"passed": True, "strain": 0.2}), (2, 100.0): (900.0, {"passed": False, "strain": 1.0})}
+    for (seed, p), (wall, t) in status.items():
+        d = tmp_path / "runs" / f"seed={seed}" / f"p={p!r}"
+        d.mkdir(parents=True)
+        (d / "status.json").write_text(json.dumps({"state": "done", "wall_seconds": wall, "stationarity": t}))
+    c = _run_costs(tmp_path).sort("p").to_dicts()
+    assert c[0] == {"p": 10.0, "core_hours": 3.0, "wall_hours_max": 2.0, "stationary_strain": pytest.approx(0.6), "stationary_strain_max": 0.7}
+    assert c[1] == {"p": 100.0, "core_hours": 0.75, "wall_hours_max": 0.5, "stationary_strain": 0.2, "stationary_strain_max": 0.2}
