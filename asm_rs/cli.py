@@ -68,13 +68,30 @@ def _reproduce(a: argparse.Namespace) -> int:
 
 
 def _info_exit(out: object, strict: bool = False) -> int:
-    """Prints the summary; the exit code is 1 for a failed run, and with ``strict`` for any
-    run that did not end done or interrupted."""
+    """Prints the summary of a run, or the table of a sweep's runs; the exit code is 1 for a
+    failed run, and with ``strict`` for any run that did not end done or interrupted."""
+    from pathlib import Path
+
+    if (Path(str(out)) / "sweep.toml").is_file():
+        return _sweep_info(Path(str(out)))
     d = info(out)  # type: ignore[arg-type]
     state = d["status"].get("state", "unknown")
     if not _quiet:
         print(_summary(d))
     return 1 if state == "failed" or (strict and state not in ("done", "interrupted")) else 0
+
+
+def _sweep_info(out: object) -> int:
+    from .analysis import to_markdown
+    from .sweeps import sweep_info
+
+    t = sweep_info(out)  # type: ignore[arg-type]
+    rows = t.to_pylist()
+    if not _quiet:
+        print(to_markdown(t).rstrip())
+        done = sum(r["state"] == "done" for r in rows)
+        print(f"\n{done} of {len(rows)} runs done; {sum(r['wall_hours'] for r in rows):.3g} core-hours so far")
+    return 1 if any(r["state"].startswith("failed") for r in rows) else 0
 
 
 def _summary(d: dict[str, object]) -> str:
@@ -127,7 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
     r.set_defaults(func=_run)
-    i = sub.add_parser("info", help="summary of a run folder")
+    i = sub.add_parser("info", help="summary of a run folder, or a table of a sweep folder's runs")
     i.add_argument("dir")
     i.set_defaults(func=lambda a: _info_exit(a.dir))
     w = sub.add_parser("sweep", help="run every combination of a sweep (again: resume it)")

@@ -58,7 +58,7 @@ from ._progress import mmss, progress_line
 from .runner import _status, _write_atomic, info, run_scene
 from .scene import Scene, _toml_value, tomllib
 
-__all__ = ["Sweep", "sweep", "scan", "ALIASES"]
+__all__ = ["Sweep", "sweep", "sweep_info", "scan", "ALIASES"]
 
 #: Short parameter names and the scene fields they set.
 ALIASES = {
@@ -413,6 +413,40 @@ def _summary_table(runs: list[Run], results: dict[str, dict[str, Any]]) -> pa.Ta
 def _write_summary(out: Path, runs: list[Run], results: dict[str, dict[str, Any]]) -> None:
     rows = [{"partition": r.path, **row} for r, row in zip(runs, _summary_rows(runs, results))]
     _write_atomic(out / "status.json", lambda p: p.write_text(json.dumps(rows, indent=1)))
+
+
+def sweep_info(out: str | Path) -> pa.Table:
+    """Where each run of the sweep in ``out`` stands, from its ``status.json``: its partition,
+    ``start`` (how it is prepared from random, "compression" or "near_jamming", or the run
+    it starts from on a ladder), ``state``,
+    ``strain`` and ``collisions`` of the run, the stationary equilibration (``stationary``:
+    passed, failed at its cap, or null while under way or for another equilibration;
+    ``equilibration_strain``, the strain it took or has taken so far; ``tests``) and
+    ``wall_hours`` (summed over resumes)."""
+    out = Path(out)
+    if not (out / "sweep.toml").is_file():
+        raise InputError(f"invalid sweep folder = {str(out)!r}: no sweep.toml there; allowed is a folder made by a sweep")
+    rows = []
+    for r in Sweep.load(out / "sweep.toml").runs():
+        st = _read_json(out / "runs" / r.path / "status.json")
+        t = st.get("stationarity") if isinstance(st.get("stationarity"), dict) else {}
+        state = st.get("state", "pending")
+        if state in ("equilibrating", "preparing") and st.get("stage"):
+            state = f"{state} ({st['stage']})"
+        elif state in ("interrupted", "failed") and st.get("phase") not in (None, "running"):
+            state = f"{state} while {st['phase']}"
+        rows.append({
+            **dict(r.partition),
+            "start": r.after or r.scene.prepare.start_from or r.scene.prepare.start,
+            "state": state,
+            "strain": float(st.get("strain", 0.0)),
+            "collisions": st.get("collisions"),
+            "stationary": t.get("passed") if t else None,
+            "equilibration_strain": float(t["strain"]) if t else st.get("equilibration_strain"),
+            "tests": t.get("tests", st.get("tests")) if t or "tests" in st else None,
+            "wall_hours": float(st.get("wall_seconds", 0.0)) / 3600,
+        })
+    return pa.Table.from_pylist(rows)
 
 
 def scan(out: str | Path, table: str) -> Any:

@@ -274,10 +274,21 @@ def test_pressure_ladder_starts_each_run_from_the_previous_pressure(tmp_path):
                 assert scene.prepare.start_from == f"../../{prev[0]}"
                 assert ts["phi"][0] > prev[1]  # compressed from the previous pressure's end
             prev = (part, ts["phi"][-1])
+    # asm_rs.sweep_info / `asm-rs info DIR`: where each run stands, from its status.json
+    info = asm_rs.sweep_info(tmp_path / "s").to_pylist()
+    assert [r["start"] for r in info if r["seed"] == 1] == ["compression", "seed=1/p=10.0", "seed=1/p=100.0"]
+    for r in info:
+        st = json.loads((tmp_path / "s" / "runs" / f"seed={r['seed']}/p={r['p']!r}" / "status.json").read_text())
+        assert r["state"] == "done" and r["collisions"] == st["collisions"] and r["strain"] == st["strain"]
+        assert r["wall_hours"] == pytest.approx(st["wall_seconds"] / 3600) and r["stationary"] is None
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "info", str(tmp_path / "s")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "| 2 | 100 | seed=2/p=10.0 | done |" in r.stdout and "6 of 6 runs done" in r.stdout
     # a ladder whose first rung fails does not run the rest
     bad = asm_rs.sweep(asm_rs.Sweep.build(TEMPLATE.with_changes(system={"n": 3}), {"p": [10.0, 100.0]}, ladder="p"),
                        out=tmp_path / "bad", processes=1).to_pylist()
     assert bad[0]["state"] == "failed" and bad[1]["state"] == "failed" and "not run" in bad[1]["error"]
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "info", str(tmp_path / "bad")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "| 10 | compression | failed while preparing |" in r.stdout
     with pytest.raises(asm_rs.InputError, match="ladder"):
         asm_rs.Sweep.build(TEMPLATE, {"seed": [1]}, ladder="p")
 
