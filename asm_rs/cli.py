@@ -90,7 +90,7 @@ def _sweep_info(out: object) -> int:
     if not _quiet:
         print(to_markdown(t).rstrip())
         done = sum(r["state"] == "done" for r in rows)
-        print(f"\n{done} of {len(rows)} runs done; {sum(r['wall_hours'] for r in rows):.3g} core-hours so far")
+        print(f"\n{done} of {len(rows)} runs done; {sum(r['cpu_hours'] for r in rows):.3g} core-hours (CPU) so far")
     return 1 if any(r["state"].startswith("failed") for r in rows) else 0
 
 

@@ -237,8 +237,8 @@ def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) 
 
 
 def _run_costs(out: Path) -> pl.DataFrame:
-    """Per pressure, from each run's ``status.json``: ``core_hours`` (the wall time of its runs,
-    summed; one core each), ``wall_hours_max`` (its longest run) and, for stationary
+    """Per pressure, from each run's ``status.json``: ``core_hours`` (the CPU time of its runs,
+    summed; their wall time where a status predates it), ``wall_hours_max`` (its longest run) and, for stationary
     equilibrations, the strain at which the test passed (``stationary_strain``, the mean over
     the runs that passed, and ``stationary_strain_max``; null where none did)."""
     import json
@@ -248,11 +248,12 @@ def _run_costs(out: Path) -> pl.DataFrame:
         path = out / "runs" / r.path / "status.json"
         st = json.loads(path.read_text()) if path.is_file() else {}
         t = st.get("stationarity") if isinstance(st.get("stationarity"), dict) else {}
-        rows.append({"p": float(r.scene.ensemble.pressure or math.nan), "wall": float(st.get("wall_seconds", math.nan)),
+        wall = float(st.get("wall_seconds", math.nan))
+        rows.append({"p": float(r.scene.ensemble.pressure or math.nan), "wall": wall, "cpu": float(st.get("cpu_seconds", wall)),
                      "passed_at": float(t["strain"]) if t.get("passed") else None})
-    df = pl.DataFrame(rows, schema={"p": pl.Float64, "wall": pl.Float64, "passed_at": pl.Float64})
+    df = pl.DataFrame(rows, schema={"p": pl.Float64, "wall": pl.Float64, "cpu": pl.Float64, "passed_at": pl.Float64})
     return df.group_by("p").agg(
-        core_hours=pl.col("wall").sum() / 3600, wall_hours_max=pl.col("wall").max() / 3600,
+        core_hours=pl.col("cpu").sum() / 3600, wall_hours_max=pl.col("wall").max() / 3600,
         stationary_strain=pl.col("passed_at").mean(), stationary_strain_max=pl.col("passed_at").max())
 
 

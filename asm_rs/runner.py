@@ -758,11 +758,17 @@ def run_scene(
         (out / "scene.toml").write_text(scene.to_toml(), encoding="utf-8")
     assert isinstance(scene, Scene)
 
-    # wall time spent on the run, summed over its resumes
-    t_start, wall0 = time.monotonic(), 0.0
+    # wall and CPU time spent on the run, summed over its resumes (the CPU time is what it
+    # cost when it shared its core, or was paused)
+    t_start, c_start, wall0, cpu0 = time.monotonic(), time.process_time(), 0.0, 0.0
 
     def status(**kw: Any) -> None:
-        _status(out, wall_seconds=round(wall0 + time.monotonic() - t_start, 3), **kw)
+        _status(out, wall_seconds=round(wall0 + time.monotonic() - t_start, 3),
+                cpu_seconds=round(cpu0 + time.process_time() - c_start, 3), **kw)
+
+    def spent(st: dict[str, Any]) -> tuple[float, float]:
+        """The times an earlier status recorded, taken out of it."""
+        return float(st.pop("wall_seconds", 0.0)), float(st.pop("cpu_seconds", 0.0))
 
     if resume and (out / "checkpoint.npz").is_file():
         st = json.loads((out / "status.json").read_text())
@@ -774,20 +780,20 @@ def run_scene(
         run = _Run(scene, out, sim, meta["parts"], meta)
         for table in run.tables.values():
             table.truncate()
-        wall0 = float(st.pop("wall_seconds", 0.0))
+        wall0, cpu0 = spent(st)
         status(**{**st, "resumes": [*st.get("resumes", []), sim.strain]})
     else:
         for name in TABLES:
             shutil.rmtree(table_dir(out, name), ignore_errors=True)
         if resume and (out / "status.json").is_file():
-            wall0 = float(json.loads((out / "status.json").read_text()).get("wall_seconds", 0.0))
+            wall0, cpu0 = spent(json.loads((out / "status.json").read_text()))
         try:
             eq: dict[str, Any] = {}  # where a killed equilibration stopped
             if resume and (out / "equilibration.npz").is_file():
                 sim, eq = _load_checkpoint(out, "equilibration.npz")
                 eq.setdefault("stage", "collisions")
                 st = json.loads((out / "status.json").read_text())
-                st.pop("wall_seconds", None)
+                spent(st)
                 at = eq.get("equilibrated", sim.strain - eq.get("start", 0.0))
                 status(**{**st, "equilibration_resumes": [*st.get("equilibration_resumes", []), at]})
             else:
@@ -798,7 +804,7 @@ def run_scene(
             _equilibrate(sim, scene, out, int(eq.get("equilibrated", 0)), status, progress)
         except KeyboardInterrupt:
             st = json.loads((out / "status.json").read_text())
-            st.pop("wall_seconds", None)
+            spent(st)
             phase = st.get("phase") if st.get("state") in ("interrupted", "failed") else st.get("state")
             status(**{**st, "state": "interrupted", "phase": phase or "preparing"})
             if progress:
@@ -806,7 +812,7 @@ def run_scene(
             return out
         except AsmError as e:
             st = json.loads((out / "status.json").read_text())
-            st.pop("wall_seconds", None)
+            spent(st)
             phase = st.get("phase") if st.get("state") in ("interrupted", "failed") else st.get("state")
             status(**{**st, "state": "failed", "phase": phase or "preparing", "error": f"{type(e).__name__}: {e}"})
             raise

@@ -422,7 +422,8 @@ def sweep_info(out: str | Path) -> pa.Table:
     ``strain`` and ``collisions`` of the run, the stationary equilibration (``stationary``:
     passed, failed at its cap, or null while under way or for another equilibration;
     ``equilibration_strain``, the strain it took or has taken so far; ``tests``) and
-    ``wall_hours`` (summed over resumes)."""
+    ``wall_hours`` and ``cpu_hours`` (summed over resumes; the CPU time of a status written
+    before it was recorded is its wall time)."""
     out = Path(out)
     if not (out / "sweep.toml").is_file():
         raise InputError(f"invalid sweep folder = {str(out)!r}: no sweep.toml there; allowed is a folder made by a sweep")
@@ -445,6 +446,7 @@ def sweep_info(out: str | Path) -> pa.Table:
             "equilibration_strain": float(t["strain"]) if t else st.get("equilibration_strain"),
             "tests": t.get("tests", st.get("tests")) if t or "tests" in st else None,
             "wall_hours": float(st.get("wall_seconds", 0.0)) / 3600,
+            "cpu_hours": float(st.get("cpu_seconds", st.get("wall_seconds", 0.0))) / 3600,
         })
     return pa.Table.from_pylist(rows)
 

@@ -71,7 +71,9 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     # longest); the quick runs equilibrate by strain, so no stationarity strain
     for row in per_p.iter_rows(named=True):
         st = json.loads((out / "runs" / f"seed=1/p={row['p']!r}" / "status.json").read_text())
-        assert row["core_hours"] == pytest.approx(st["wall_seconds"] / 3600, rel=1e-12) == row["wall_hours_max"]
+        assert row["core_hours"] == pytest.approx(st["cpu_seconds"] / 3600, rel=1e-12)
+        assert row["wall_hours_max"] == pytest.approx(st["wall_seconds"] / 3600, rel=1e-12)
+        assert 0 < st["cpu_seconds"] < 1.5 * st["wall_seconds"]  # one thread, mostly
         assert row["stationary_strain"] is None and row["stationary_strain_max"] is None
     # the gap exponent is of the pairs of network particles (rattlers' gaps left out) in the
     # last snapshots at the top pressure
@@ -187,7 +189,9 @@ def test_run_costs_per_pressure(tmp_path):
     for (seed, p), (wall, t) in status.items():
         d = tmp_path / "runs" / f"seed={seed}" / f"p={p!r}"
         d.mkdir(parents=True)
-        (d / "status.json").write_text(json.dumps({"state": "done", "wall_seconds": wall, "stationarity": t}))
+        # the CPU time where recorded (a run that shared its core), else the wall time
+        cpu = {"cpu_seconds": wall / 2} if p == 10.0 else {}
+        (d / "status.json").write_text(json.dumps({"state": "done", "wall_seconds": wall, **cpu, "stationarity": t}))
     c = _run_costs(tmp_path).sort("p").to_dicts()
-    assert c[0] == {"p": 10.0, "core_hours": 3.0, "wall_hours_max": 2.0, "stationary_strain": pytest.approx(0.6), "stationary_strain_max": 0.7}
+    assert c[0] == {"p": 10.0, "core_hours": 1.5, "wall_hours_max": 2.0, "stationary_strain": pytest.approx(0.6), "stationary_strain_max": 0.7}
     assert c[1] == {"p": 100.0, "core_hours": 0.75, "wall_hours_max": 0.5, "stationary_strain": 0.2, "stationary_strain_max": 0.2}

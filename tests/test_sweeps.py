@@ -281,6 +281,7 @@ def test_pressure_ladder_starts_each_run_from_the_previous_pressure(tmp_path):
         st = json.loads((tmp_path / "s" / "runs" / f"seed={r['seed']}/p={r['p']!r}" / "status.json").read_text())
         assert r["state"] == "done" and r["collisions"] == st["collisions"] and r["strain"] == st["strain"]
         assert r["wall_hours"] == pytest.approx(st["wall_seconds"] / 3600) and r["stationary"] is None
+        assert r["cpu_hours"] == pytest.approx(st["cpu_seconds"] / 3600)
     r = subprocess.run([sys.executable, "-m", "asm_rs", "info", str(tmp_path / "s")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "| 2 | 100 | seed=2/p=10.0 | done |" in r.stdout and "6 of 6 runs done" in r.stdout
     # a ladder whose first rung fails does not run the rest
