@@ -12,9 +12,10 @@
   pooled values, which treat the snapshots as independent.
 - **The decorrelation strain in collisions**: γ_d over the strain per collision, per particle.
 - **Drift over the recorded run**: φ, 2D − z, μ (samples) and V_na (at the collisions) in
-  its first and last fifth, and the main exponents fitted on the whole run, its last half
-  and its last fifth (10 strain blocks of each window). A stationary run gives the same
-  numbers in each.
+  its first and last fifth (averaged over the seeds at each pressure), and the main
+  exponents fitted on the whole runs, their last half and their last fifth (10 strain blocks
+  of each run's window; the bootstrap resamples seeds and blocks). A stationary run gives
+  the same numbers in each.
 - **Bucklers**: θ with the contacts of network particles that have exactly D + 1 contacts
   left out, beside θ of all the network's contacts.
 """
@@ -100,34 +101,46 @@ FIFTH = 5
 
 
 def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
-    """First and last fifth of each run, and the main fits over the later parts of the runs."""
+    """First and last fifth of each run (averaged over the runs at a pressure: its seeds),
+    and the main fits over the later parts of the runs."""
     net = pl.when(pl.col("z_rattler_free") > 0).then(pl.col("delta_z"))  # null: no network
-    ts = asm_rs.scan(out, "timeseries").collect().sort("p", "strain").with_columns(
-        delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"))
-    coll = asm_rs.scan(out, "collisions").collect().sort("p", "strain").with_columns(delta_z=net)
-    rows: dict[str, list[object]] = {"p": [], "strain": []}
+    ts = asm_rs.scan(out, "timeseries").collect()
+    runs = ["p", *[k for k in ("seed", "n", "dim") if k in ts.columns]]
+    ts = ts.sort(*runs, "strain").with_columns(delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"))
+    coll = asm_rs.scan(out, "collisions").collect().sort(*runs, "strain").with_columns(delta_z=net)
+    rows: dict[str, list[object]] = {"p": [], "runs": [], "strain": []}
     for (p,), t in ts.group_by(["p"], maintain_order=True):
         c = coll.filter(pl.col("p") == p)
+        heads: dict[str, list[float]] = {}
+        tails: dict[str, list[float]] = {}
+        strains = []
+        for key, run in t.group_by(runs, maintain_order=True):
+            cr = c.filter(pl.all_horizontal([pl.col(k) == v for k, v in zip(runs, key)]))
+            strains.append(float(run["strain"].max() - run["strain"].min()))
+            for df, col in ((run, "phi"), (run, "delta_z_raw"), (run, "mu"), (cr, "rms_vna")):
+                fifth = max(1, df.height // FIFTH)
+                heads.setdefault(col, []).append(float(df[col].head(fifth).mean()))
+                tails.setdefault(col, []).append(float(df[col].tail(fifth).mean()))
         rows["p"].append(p)
-        rows["strain"].append(float(t["strain"].max() - t["strain"].min()))
-        for df, col in ((t, "phi"), (t, "delta_z_raw"), (t, "mu"), (c, "rms_vna")):
-            fifth = df.height // FIFTH
-            a, b = df[col].head(fifth).mean(), df[col].tail(fifth).mean()
-            rows.setdefault(col, []).append(f"{a:.4g} → {b:.4g}")
+        rows["runs"].append(len(strains))
+        rows["strain"].append(float(np.mean(strains)))
+        for col in heads:
+            rows.setdefault(col, []).append(f"{np.mean(heads[col]):.4g} → {np.mean(tails[col]):.4g}")
     fits: dict[str, list[object]] = {"quantity": list(WINDOW_FITS)}
+    units = [k for k in runs if k != "p"] + ["block"]
     for label, frac in (("whole run", 1.0), ("last half", 0.5), ("last fifth", 1 / FIFTH)):
-        data = {"timeseries": _tails(ts, frac), "collisions": _tails(coll, frac)}
+        data = {"timeseries": _tails(ts, frac, runs), "collisions": _tails(coll, frac, runs)}
         fits[label] = [
-            _interval(an.fit_vs(data[table], x, y, by="p", blocks="block").fit.to_pylist()[0])
+            _interval(an.fit_vs(data[table], x, y, by="p", blocks=units).fit.to_pylist()[0])
             for table, x, y in WINDOW_FITS.values()
         ]
     return pa.table(rows), pa.table(fits)
 
 
-def _tails(df: pl.DataFrame, frac: float) -> pl.DataFrame:
-    """The last ``frac`` of each pressure's rows, with 10 strain blocks each."""
+def _tails(df: pl.DataFrame, frac: float, runs: list[str]) -> pl.DataFrame:
+    """The last ``frac`` of each run's rows, with 10 strain blocks each."""
     parts = []
-    for _, part in df.group_by(["p"], maintain_order=True):
+    for _, part in df.group_by(runs, maintain_order=True):
         part = part.tail(max(1, round(frac * part.height)))
         parts.append(part.with_columns(block=pl.Series(an.strain_blocks(part["strain"].to_numpy(), 10))))
     return pl.concat(parts)
