@@ -249,7 +249,8 @@ def test_sweep_file_round_trip(tmp_path):
         asm_rs.Sweep.from_dict({**d, "set": {"run.strain": -1.0}})
 
 
-@pytest.mark.parametrize("name, n_runs", [("quick_2d", 6), ("seed_3d", 5), ("seed_3d_stationary", 15), ("finite_size_3d", 6)])
+@pytest.mark.parametrize("name, n_runs", [("quick_2d", 6), ("seed_3d", 5), ("seed_3d_stationary", 15),
+                                          ("seed_3d_stationary_n500", 15), ("finite_size_3d", 6)])
 def test_example_sweeps_load(name, n_runs):
     root = os.path.join(os.path.dirname(__file__), "..", "examples", "sweeps")
     sw = asm_rs.Sweep.load(os.path.join(root, f"{name}.toml"))
