@@ -56,7 +56,7 @@ QUICK: dict[str, Any] = {
 }
 
 N_BLOCKS = 10
-#: Snapshots per pressure pooled for P(f/p) and the gaps (the last ones of the first run).
+#: Snapshots per run pooled for P(f/p) and the gaps (the last ones of each run at a pressure).
 N_SNAPSHOTS = 10
 
 
@@ -269,24 +269,20 @@ def network(s: pl.DataFrame, c: pl.DataFrame) -> tuple[np.ndarray, np.ndarray, n
 
 
 def last_snapshots(out: str | Path, last: int = N_SNAPSHOTS) -> dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]]:
-    """The ``last`` snapshots (particles sorted by index, contacts) of the first run at each
-    pressure of the sweep in ``out``, newest first."""
+    """The ``last`` snapshots (particles sorted by index, contacts) of each run at each
+    pressure of the sweep in ``out`` (its seeds), run after run, each run's newest first."""
     out = Path(out)
     if not (out / "snapshots").is_dir():
         return {}
     s = scan(out, "snapshots").collect()
     run_keys = ["p", *[k for k in s.columns if k in ("seed", "n", "dim")]]
     c = scan(out, "snapshot_contacts").collect()
-    res = {}
-    for (p,), part in s.group_by(["p"], maintain_order=True):
-        first = part.sort(run_keys).head(1)
-        sel = [pl.col(k) == first[k][0] for k in run_keys]
-        sp = part.filter(*sel)
-        cp = c.filter(*sel)
+    res: dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]] = {}
+    for key, sp in s.sort(run_keys).group_by(run_keys, maintain_order=True):
+        cp = c.filter(*[pl.col(k) == v for k, v in zip(run_keys, key)])
         strains = sorted(set(sp["strain"].to_list()), reverse=True)[:last]
-        res[float(p)] = [
-            (sp.filter(pl.col("strain") == t).sort("particle"), cp.filter(pl.col("strain") == t)) for t in strains
-        ]
+        res.setdefault(float(key[0]), []).extend(
+            (sp.filter(pl.col("strain") == t).sort("particle"), cp.filter(pl.col("strain") == t)) for t in strains)
     return res
 
 

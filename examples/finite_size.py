@@ -10,7 +10,7 @@ Each argument is the folder of a reproduced sweep (``asm-rs reproduce``; its
 - the runs (``seeds``) and whether every recorded window passes the stationarity test
   (``stationary``, as ``reproduce`` marks it; both empty for a table without them);
 - δz, Ω_c, Ω_v and f_coll, each with its standard error over strain blocks and seeds;
-- θ of P(f/p) over the last snapshots of the first run, rattler-free contacts, as
+- θ of P(f/p) over the last snapshots of each run (its seeds), rattler-free contacts, as
   ``reproduce`` fits it at its top pressure;
 - Ω_c/N, and for each quantity its distance from the largest N's value in combined
   standard errors. The seed predicts Ω_c ~ 1/δz in the bulk; a ``regime`` of
@@ -40,7 +40,7 @@ CUT_OFF = 3.0
 
 def theta_per_pressure(out: Path) -> pl.DataFrame:
     """θ with its interval at each pressure, from the rattler-free contacts of the last
-    snapshots of the first run there (those that keep a network, as ``reproduce`` pools them)."""
+    snapshots of each run there (those that keep a network, as ``reproduce`` pools them)."""
     rows = []
     for p, frames in last_snapshots(out).items():
         f = [c["force"].to_numpy()[net[3]] / p for s, c in frames if (net := network(s, c)) is not None]

@@ -7,7 +7,7 @@
   per-pressure means and their standard errors (``analysis/per_pressure.parquet``). A slope
   that drifts with p says the fit across all pressures averages a crossover.
 - **θ and the gap exponent at each pressure**, in several fit windows, over the last
-  snapshots of the first run at each pressure (as ``reproduce`` pools them), with the gaps
+  snapshots of each run at each pressure (as ``reproduce`` pools them), with the gaps
   of all pairs and of the rattler-free network only. The intervals are bootstraps over the
   pooled values, which treat the snapshots as independent.
 - **The decorrelation strain in collisions**: γ_d over the strain per collision, per particle.

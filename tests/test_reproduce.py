@@ -195,3 +195,21 @@ def test_run_costs_per_pressure(tmp_path):
     c = _run_costs(tmp_path).sort("p").to_dicts()
     assert c[0] == {"p": 10.0, "core_hours": 1.5, "wall_hours_max": 2.0, "stationary_strain": pytest.approx(0.6), "stationary_strain_max": 0.7}
     assert c[1] == {"p": 100.0, "core_hours": 0.75, "wall_hours_max": 0.5, "stationary_strain": 0.2, "stationary_strain_max": 0.2}
+
+
+def test_last_snapshots_pool_every_seed(tmp_path):
+    """θ and the gaps pool the last snapshots of each run at a pressure, every seed's."""
+    from asm_rs.reproduce import last_snapshots
+
+    d = QUICK["template"]
+    template = asm_rs.Scene.from_dict({**d, "system": {**d["system"], "n": 64},
+                                       "prepare": {"equilibration_strain": 0.0, "equilibration_collisions": 50},
+                                       "run": {**d["run"], "collisions": 300}})
+    asm_rs.sweep(template, {"seed": [1, 2], "p": [100.0]}, tmp_path / "s", processes=1)
+    frames = last_snapshots(tmp_path / "s", last=3)[100.0]
+    assert [s["seed"][0] for s, _ in frames] == [1, 1, 1, 2, 2, 2]
+    for run in (frames[:3], frames[3:]):
+        strains = [s["strain"][0] for s, _ in run]
+        assert strains == sorted(strains, reverse=True) and len(set(strains)) == 3
+        assert all(s["particle"].to_list() == list(range(64)) and (c["strain"] == s["strain"][0]).all()
+                   and (c["seed"] == s["seed"][0]).all() for s, c in run)
