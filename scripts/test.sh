@@ -11,4 +11,5 @@ cargo test --release -p asm-core
 echo "== mypy (the typed package) =="
 .venv/bin/python -m mypy
 echo "== pytest =="
-.venv/bin/python -m pytest -q "$@"
+# one worker per core; a test file stays on one worker, so that its module fixtures are made once
+.venv/bin/python -m pytest -q -n auto --dist loadfile "$@"
