@@ -247,7 +247,7 @@ def _run_costs(out: Path) -> pl.DataFrame:
     for r in Sweep.load(out / "sweep.toml").runs():
         path = out / "runs" / r.path / "status.json"
         st = json.loads(path.read_text()) if path.is_file() else {}
-        t = st.get("stationarity") if isinstance(st.get("stationarity"), dict) else {}
+        t: dict[str, Any] = st["stationarity"] if isinstance(st.get("stationarity"), dict) else {}
         wall = float(st.get("wall_seconds", math.nan))
         rows.append({"p": float(r.scene.ensemble.pressure or math.nan), "wall": wall, "cpu": float(st.get("cpu_seconds", wall)),
                      "passed_at": float(t["strain"]) if t.get("passed") else None})

@@ -430,7 +430,7 @@ def sweep_info(out: str | Path) -> pa.Table:
     rows = []
     for r in Sweep.load(out / "sweep.toml").runs():
         st = _read_json(out / "runs" / r.path / "status.json")
-        t = st.get("stationarity") if isinstance(st.get("stationarity"), dict) else {}
+        t: dict[str, Any] = st["stationarity"] if isinstance(st.get("stationarity"), dict) else {}
         state = st.get("state", "pending")
         if state in ("equilibrating", "preparing") and st.get("stage"):
             state = f"{state} ({st['stage']})"
