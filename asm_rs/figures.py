@@ -195,3 +195,31 @@ def curves(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *
     _caption(fig, caption)
     fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
+
+
+def equilibration(runs: dict[float, dict[str, tuple[pl.DataFrame, float | None]]], path: str | Path, *,
+                  columns: Sequence[str] = ("phi", "z_rattler_free", "mu", "vna2"), caption: str = "") -> None:
+    """The stationary equilibrations of a sweep: each column (rows) against the strain of the
+    stage, one panel per pressure (columns) and one line per run, with a dashed line where
+    its test passed. ``runs``: p -> {label: (its samples, the strain it passed at or None)}."""
+    plt = _plt()
+    ps = sorted(runs)
+    fig, axes = plt.subplots(len(columns), len(ps), figsize=(2.6 * len(ps), 1.9 * len(columns)), squeeze=False, sharex="col")
+    names = {"z_rattler_free": "rattler-free $z$", "vna2": r"$\sum V_\mathrm{na}^2$"}
+    for j, p in enumerate(ps):
+        for label, (df, passed) in runs[p].items():
+            for i, c in enumerate(columns):
+                ax = axes[i][j]
+                line = ax.plot(df["strain"].to_numpy(), df[c].to_numpy(), lw=0.8, label=label)[0]
+                if passed is not None:
+                    ax.axvline(passed, color=line.get_color(), ls="--", lw=0.8)
+        axes[0][j].set_title(f"p = {p:g}", fontsize=9)
+        axes[-1][j].set_xlabel("strain of the stage", fontsize=8)
+    for i, c in enumerate(columns):
+        axes[i][0].set_ylabel(LABELS.get(c, names.get(c, c)), fontsize=8)
+    for ax in np.ravel(axes):
+        ax.tick_params(labelsize=7)
+    axes[0][0].legend(fontsize=7)
+    _caption(fig, caption)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)

@@ -257,6 +257,24 @@ def _run_costs(out: Path) -> pl.DataFrame:
         stationary_strain=pl.col("passed_at").mean(), stationary_strain_max=pl.col("passed_at").max())
 
 
+def _equilibrations(out: Path) -> dict[float, dict[str, tuple[pl.DataFrame, float | None]]]:
+    """Each run's stationary equilibration (its ``stationarity.parquet``) and the strain at
+    which its test passed, by pressure and seed."""
+    import json
+
+    res: dict[float, dict[str, tuple[pl.DataFrame, float | None]]] = {}
+    for r in Sweep.load(out / "sweep.toml").runs():
+        d = out / "runs" / r.path
+        if not (d / "stationarity.parquet").is_file():
+            continue
+        st = json.loads((d / "status.json").read_text()) if (d / "status.json").is_file() else {}
+        t = st["stationarity"] if isinstance(st.get("stationarity"), dict) else {}
+        label = ", ".join(f"{k} {v}" for k, v in r.partition if k != "p") or r.path
+        res.setdefault(float(r.scene.ensemble.pressure or math.nan), {})[label] = (
+            pl.read_parquet(d / "stationarity.parquet"), float(t["strain"]) if t.get("passed") else None)
+    return res
+
+
 def network(s: pl.DataFrame, c: pl.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """A snapshot's rattler-free network: positions, contact pairs, the rattlers (per
     particle) and the contacts between network particles (per contact); ``None`` where fewer
@@ -387,6 +405,9 @@ def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Tabl
             d = an.density_of_states(lam, bins=30)
             curves[f"p = {p:g}"] = (d["center"].to_numpy(), d["density"].to_numpy())
         figures.curves(curves, fdir / "density_of_states.png", xlabel="ω", ylabel="D(ω)", title="spectrum of N (rattler-free network, newest snapshot with one)", caption=caption)
+    eq = _equilibrations(out)
+    if eq:
+        figures.equilibration(eq, fdir / "equilibration.png", caption=f"stationary equilibrations, dashed: where the test passed; {caption}")
     if (out / "response_forces").is_dir() and "z" not in scan(out, "response_velocities").collect_schema().names():
         rf = scan(out, "response_forces").collect()
         rv = scan(out, "response_velocities").collect()

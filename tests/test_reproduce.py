@@ -213,3 +213,25 @@ def test_last_snapshots_pool_every_seed(tmp_path):
         assert strains == sorted(strains, reverse=True) and len(set(strains)) == 3
         assert all(s["particle"].to_list() == list(range(64)) and (c["strain"] == s["strain"][0]).all()
                    and (c["seed"] == s["seed"][0]).all() for s, c in run)
+
+
+def test_equilibration_curves_of_a_stationary_sweep(tmp_path):
+    """figures/equilibration.png: each run's stationary equilibration, as its
+    stationarity.parquet holds it, and the strain its status.json says the test passed at."""
+    from asm_rs import figures
+    from asm_rs.reproduce import _equilibrations
+
+    d = QUICK["template"]
+    template = asm_rs.Scene.from_dict({**d, "system": {**d["system"], "n": 32},
+                                       "prepare": {"equilibration_strain": 0.0, "equilibration": "stationary", "stationary_window": 0.02},
+                                       "run": {**d["run"], "collisions": 50}, "observables": {"timeseries": {"interval": 0.001}}})
+    asm_rs.sweep(template, {"seed": [1, 2], "p": [100.0]}, tmp_path / "s", processes=1)
+    eq = _equilibrations(tmp_path / "s")
+    assert list(eq) == [100.0] and list(eq[100.0]) == ["seed 1", "seed 2"]
+    for seed in (1, 2):
+        run = tmp_path / "s" / "runs" / f"seed={seed}" / "p=100.0"
+        samples, passed = eq[100.0][f"seed {seed}"]
+        assert samples.equals(pl.read_parquet(run / "stationarity.parquet"))
+        assert passed == json.loads((run / "status.json").read_text())["stationarity"]["strain"] == samples["strain"][-1]
+    figures.equilibration(eq, tmp_path / "eq.png")
+    assert (tmp_path / "eq.png").stat().st_size > 10_000
