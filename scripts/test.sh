@@ -11,5 +11,6 @@ cargo test --release -p asm-core
 echo "== mypy (the typed package) =="
 .venv/bin/python -m mypy
 echo "== pytest =="
-# one worker per core; a test file stays on one worker, so that its module fixtures are made once
-.venv/bin/python -m pytest -q -n auto --dist loadfile "$@"
+# one worker per core; a test file stays on one worker, so that its module fixtures are made
+# once; the longest files first (test_runs.py alone is about 5 min), so that none ends last
+.venv/bin/python -m pytest -q -n auto --dist loadfile tests/test_runs.py tests/test_reproduce.py tests "$@"
