@@ -38,7 +38,12 @@ def _run(a: argparse.Namespace) -> int:
 def _sweep(a: argparse.Namespace) -> int:
     from .sweeps import Sweep, sweep
 
-    t = sweep(Sweep.load(a.sweep), out=a.out, client=a.scheduler, processes=a.processes, progress=not a.quiet)
+    try:
+        t = sweep(Sweep.load(a.sweep), out=a.out, client=a.scheduler, processes=a.processes, progress=not a.quiet)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"\ninterrupted: the runs in progress saved where they were; the same command resumes them "
+                         f"(asm-rs info {a.out} shows where each stands)\n")
+        return 130
     rows = t.to_pylist()
     if not a.quiet:
         for r in rows:

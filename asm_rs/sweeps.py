@@ -256,6 +256,7 @@ def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
     status = _read_json(out / "status.json")
     if status.get("state") == "done":
         return {**status, "skipped": True, "wall_s": 0.0, "rows": _rows(out)}
+    _interrupted.clear()
     _running.set()
     try:
         prepared = (out / "checkpoint.npz").is_file() or (out / "equilibration.npz").is_file()
@@ -352,11 +353,29 @@ def _drive(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[Run],
     resume from their checkpoints (at most once per run, and twice more)."""
     pending = {r.path: r for r in todo}
     flying: dict[Any, Run] = {}
+    try:
+        _drive_loop(backend, out, runs, todo, results, bar, pending, flying)
+    except KeyboardInterrupt:
+        # SIGINT sent to the driver alone (after Ctrl-C in a terminal the workers have their
+        # own): the runs in progress stop and save, and are collected as interrupted
+        backend.interrupt()
+        for f, r in flying.items():
+            try:
+                results[r.path] = f.result()
+            except Exception:  # a broken pool: the run resumes from its checkpoint
+                pass
+        _write_summary(out, runs, results)
+        raise
+    _write_summary(out, runs, results)
+
+
+def _drive_loop(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[Run], results: dict[str, dict[str, Any]],
+                bar: _Progress, pending: dict[str, Run], flying: dict[Any, Run]) -> None:
     restarts, broken = 0, False
     while pending or flying:
         for path, r in list(pending.items()):
             before = results.get(r.after or "", {}).get("state") if r.after else "done"
-            if before == "done":
+            if before == "done" and len(flying) < backend.slots:
                 flying[backend.submit(_run_one, str(out / "runs" / path), r.scene.to_toml(), path)] = r
                 del pending[path]
             elif before == "failed":
@@ -387,7 +406,6 @@ def _drive(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[Run],
                 pending.clear()
             else:
                 backend.restart()
-    _write_summary(out, runs, results)
 
 
 def _summary_rows(runs: list[Run], results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -471,6 +489,16 @@ def scan(out: str | Path, table: str) -> Any:
 
 _driver: int | None = None  # in a local worker: the sweep's driver process
 _running = threading.Event()  # in a worker: a run is in progress
+_interrupted = threading.Event()  # in a worker: the run in progress was sent SIGINT
+
+
+def _on_sigint(signum: int, frame: Any) -> None:
+    """A local worker's SIGINT: it stops the run in progress as Ctrl-C does, once (a second
+    one, as after Ctrl-C in a terminal the driver's arrives beside the terminal's, would cut
+    the run's save short); an idle worker ignores it."""
+    if _running.is_set() and not _interrupted.is_set():
+        _interrupted.set()
+        raise KeyboardInterrupt
 
 
 def _stop_with_driver() -> None:
@@ -480,9 +508,9 @@ def _stop_with_driver() -> None:
     restarted sweep."""
     global _driver
     _driver = os.getppid()
-    # a driver started in the background by a script (`asm-rs sweep ... &`, nohup) passes
-    # SIGINT ignored to its workers, and an ignored SIGINT would not stop the run
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # also where a driver started in the background by a script (`asm-rs sweep ... &`,
+    # nohup) passes SIGINT ignored to its workers: an ignored SIGINT would not stop the run
+    signal.signal(signal.SIGINT, _on_sigint)
 
     def watch() -> None:
         while os.getppid() == _driver:
@@ -500,6 +528,9 @@ class _Local:
 
     def __init__(self, processes: int) -> None:
         self.processes = processes
+        # a run is submitted when a worker is free, so that none waits in the pool's queue
+        # (where an interrupt could not reach it)
+        self.slots = processes
         self.pool = self._new()
 
     def _new(self) -> cf.ProcessPoolExecutor:
@@ -507,6 +538,15 @@ class _Local:
 
     def submit(self, fn: Any, *args: Any) -> cf.Future[Any]:
         return self.pool.submit(fn, *args)
+
+    def interrupt(self) -> None:
+        """SIGINT to every worker: the runs in progress stop as at Ctrl-C, saving where they
+        are (idle workers ignore it)."""
+        for proc in list((getattr(self.pool, "_processes", None) or {}).values()):
+            try:
+                os.kill(proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
 
     def restart(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
@@ -529,12 +569,16 @@ class _Dask:
             raise MissingDependencyError("distributed", "sweeps on a Dask cluster (client=)", "dask") from None
         self.own = isinstance(client, str)
         self.client = distributed.Client(client) if self.own else client
+        self.slots = math.inf  # the cluster queues the runs itself
 
     def submit(self, fn: Any, *args: Any) -> Any:
         return self.client.submit(fn, *args, pure=False, key=f"asm-rs-run-{args[2]}-{time.time_ns()}")
 
     def restart(self) -> None:  # pragma: no cover - Dask reschedules by itself
         raise NotImplementedError
+
+    def interrupt(self) -> None:
+        """Nothing: the cluster's workers are the cluster's to stop (their runs resume)."""
 
     def __enter__(self) -> _Dask:
         return self

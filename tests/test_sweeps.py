@@ -152,13 +152,16 @@ def _alive(pid):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-@pytest.mark.parametrize("phase", ["running", "equilibrating"])
-def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase):
+@pytest.mark.parametrize("phase, stop", [("running", "TERM"), ("equilibrating", "TERM"), ("equilibrating", "INT"),
+                                         ("equilibrating", "GROUP")])
+def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase, stop):
     """The sweep's driver is killed (SIGTERM, as a batch system ends a job) while its run
     runs, or while it equilibrates to stationarity: its worker stops the run as at Ctrl-C,
     saving where it is, and exits, instead of running on unseen; the sweep run again resumes
-    that run from where it stopped. The driver starts with SIGINT ignored, as
-    `asm-rs sweep ... &` from a script or under `nohup` leaves it and its workers."""
+    that run from where it stopped. Killed, the driver starts with SIGINT ignored, as
+    `asm-rs sweep ... &` from a script or under `nohup` leaves it and its workers. Sent
+    SIGINT alone (not its workers), it passes it on to them and exits with 130 once their
+    runs have saved; so it does after Ctrl-C in a terminal, SIGINT to its process group."""
     if phase == "running":
         scene = TEMPLATE.with_changes(run={"strain": 3.0, "checkpoint_every": 1.0})
     else:  # a test that cannot pass (tolerance 1e-9 SE) equilibrates to its strain limit
@@ -169,8 +172,9 @@ def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase):
     (tmp_path / "sweep.toml").write_text('scene = "template.toml"\n[vary]\nseed = [1]\n')
     cmd = [sys.executable, "-m", "asm_rs", "sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "s"), "--processes", "1", "-q"]
     status = tmp_path / "s" / "runs" / "seed=1" / "status.json"
-    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    sigint = signal.SIG_IGN if stop == "TERM" else signal.SIG_DFL
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, sigint), start_new_session=stop == "GROUP")
     t0 = time.monotonic()
     while not (status.is_file() and f'"{phase}"' in status.read_text()):
         assert driver.poll() is None
@@ -178,8 +182,13 @@ def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase):
         time.sleep(0.02)
     workers = _workers_of(driver.pid)
     assert len(workers) == 1
-    driver.terminate()
-    driver.wait(timeout=30)
+    if stop == "GROUP":
+        os.killpg(driver.pid, signal.SIGINT)
+    else:
+        driver.send_signal(getattr(signal, f"SIG{stop}"))
+    _, err = driver.communicate(timeout=30)
+    if stop in ("INT", "GROUP"):
+        assert driver.returncode == 130 and "the same command resumes them" in err and "Traceback" not in err
     t0 = time.monotonic()
     while any(_alive(w) for w in workers):  # the equilibration alone would take ~15 s
         assert time.monotonic() - t0 < 10, "the worker runs on without its driver"
