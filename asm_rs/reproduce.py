@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 from . import analysis as an
 from .errors import InputError
 from .scene import Scene
-from .sweeps import Sweep, scan, sweep
+from .sweeps import Sweep, scan, sweep, sweep_info
 
 __all__ = ["QUICK", "analyse", "last_snapshots", "network", "reproduce"]
 
@@ -237,24 +237,16 @@ def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) 
 
 
 def _run_costs(out: Path) -> pl.DataFrame:
-    """Per pressure, from each run's ``status.json``: ``core_hours`` (the CPU time of its runs,
-    summed; their wall time where a status predates it), ``wall_hours_max`` (its longest run) and, for stationary
+    """Per pressure, from :func:`asm_rs.sweeps.sweep_info`: ``core_hours`` (the CPU time of
+    its runs, summed), ``wall_hours_max`` (its longest run) and, for stationary
     equilibrations, the strain at which the test passed (``stationary_strain``, the mean over
     the runs that passed, and ``stationary_strain_max``; null where none did)."""
-    import json
-
-    rows = []
-    for r in Sweep.load(out / "sweep.toml").runs():
-        path = out / "runs" / r.path / "status.json"
-        st = json.loads(path.read_text()) if path.is_file() else {}
-        t: dict[str, Any] = st["stationarity"] if isinstance(st.get("stationarity"), dict) else {}
-        wall = float(st.get("wall_seconds", math.nan))
-        rows.append({"p": float(r.scene.ensemble.pressure or math.nan), "wall": wall, "cpu": float(st.get("cpu_seconds", wall)),
-                     "passed_at": float(t["strain"]) if t.get("passed") else None})
-    df = pl.DataFrame(rows, schema={"p": pl.Float64, "wall": pl.Float64, "cpu": pl.Float64, "passed_at": pl.Float64})
-    return df.group_by("p").agg(
-        core_hours=pl.col("cpu").sum() / 3600, wall_hours_max=pl.col("wall").max() / 3600,
-        stationary_strain=pl.col("passed_at").mean(), stationary_strain_max=pl.col("passed_at").max())
+    runs = pl.from_arrow(sweep_info(out))
+    assert isinstance(runs, pl.DataFrame)
+    passed = pl.when(pl.col("stationary").fill_null(False)).then(pl.col("equilibration_strain").cast(pl.Float64))
+    return runs.group_by(pl.col("p").cast(pl.Float64)).agg(
+        core_hours=pl.col("cpu_hours").sum(), wall_hours_max=pl.col("wall_hours").max(),
+        stationary_strain=passed.mean(), stationary_strain_max=passed.max())
 
 
 def _equilibrations(out: Path) -> dict[float, dict[str, tuple[pl.DataFrame, float | None]]]:
