@@ -436,12 +436,11 @@ def _write_summary(out: Path, runs: list[Run], results: dict[str, dict[str, Any]
 def sweep_info(out: str | Path) -> pa.Table:
     """Where each run of the sweep in ``out`` stands, from its ``status.json``: its partition,
     ``start`` (how it is prepared from random, "compression" or "near_jamming", or the run
-    it starts from on a ladder), ``state``,
-    ``strain`` and ``collisions`` of the run, the stationary equilibration (``stationary``:
-    passed, failed at its cap, or null while under way or for another equilibration;
-    ``equilibration_strain``, the strain it took or has taken so far; ``tests``) and
-    ``wall_hours`` and ``cpu_hours`` (summed over resumes; the CPU time of a status written
-    before it was recorded is its wall time)."""
+    it starts from on a ladder), ``state``, ``strain`` and ``collisions`` of the run, the
+    stationary equilibration (``stationary``: passed, failed at its cap, or null while under
+    way or for another equilibration; ``equilibration_strain``, the strain it took or has
+    taken so far; ``tests``) and ``wall_hours`` and ``cpu_hours`` (summed over resumes; the
+    CPU time of a status written before it was recorded is its wall time)."""
     out = Path(out)
     if not (out / "sweep.toml").is_file():
         raise InputError(f"invalid sweep folder = {str(out)!r}: no sweep.toml there; allowed is a folder made by a sweep")
