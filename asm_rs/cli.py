@@ -15,6 +15,7 @@ import argparse
 import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from ._asm_rs import __version__
 from .errors import AsmError
@@ -75,8 +76,6 @@ def _reproduce(a: argparse.Namespace) -> int:
 def _info_exit(out: object, strict: bool = False) -> int:
     """Prints the summary of a run, or the table of a sweep's runs; the exit code is 1 for a
     failed run, and with ``strict`` for any run that did not end done or interrupted."""
-    from pathlib import Path
-
     if (Path(str(out)) / "sweep.toml").is_file():
         return _sweep_info(Path(str(out)))
     d = info(out)  # type: ignore[arg-type]

@@ -251,19 +251,15 @@ def _run_costs(out: Path) -> pl.DataFrame:
 
 def _equilibrations(out: Path) -> dict[float, dict[str, tuple[pl.DataFrame, float | None]]]:
     """Each run's stationary equilibration (its ``stationarity.parquet``) and the strain at
-    which its test passed, by pressure and seed."""
-    import json
-
+    which its test passed (:func:`asm_rs.sweeps.sweep_info`), by pressure and seed."""
     res: dict[float, dict[str, tuple[pl.DataFrame, float | None]]] = {}
-    for r in Sweep.load(out / "sweep.toml").runs():
-        d = out / "runs" / r.path
-        if not (d / "stationarity.parquet").is_file():
+    for r, row in zip(Sweep.load(out / "sweep.toml").runs(), sweep_info(out).to_pylist()):
+        samples = out / "runs" / r.path / "stationarity.parquet"
+        if not samples.is_file():
             continue
-        st = json.loads((d / "status.json").read_text()) if (d / "status.json").is_file() else {}
-        t = st["stationarity"] if isinstance(st.get("stationarity"), dict) else {}
         label = ", ".join(f"{k} {v}" for k, v in r.partition if k != "p") or r.path
         res.setdefault(float(r.scene.ensemble.pressure or math.nan), {})[label] = (
-            pl.read_parquet(d / "stationarity.parquet"), float(t["strain"]) if t.get("passed") else None)
+            pl.read_parquet(samples), float(row["equilibration_strain"]) if row["stationary"] else None)
     return res
 
 
