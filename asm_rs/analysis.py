@@ -171,6 +171,19 @@ def _resample_sums(stats: Array, n_boot: int, rng: np.random.Generator) -> Array
     return out
 
 
+def _resample_nested(stats: Sequence[Array], n_boot: int, rng: np.random.Generator) -> Array:
+    """(n_boot, k): the sums over a two-stage bootstrap of clusters (``stats[c]``, (m_c, k),
+    the units of cluster c): the clusters are resampled, then the units of each drawn
+    cluster. A cluster drawn n times contributes n * m_c units drawn from its own."""
+    drawn = rng.multinomial(len(stats), np.full(len(stats), 1.0 / len(stats)), size=n_boot)  # (n_boot, K)
+    out = np.zeros((n_boot, stats[0].shape[1]))
+    for c, st in enumerate(stats):
+        m = st.shape[0]
+        counts = rng.multinomial(drawn[:, c] * m, np.full(m, 1.0 / m))  # (n_boot, m_c)
+        out += counts.astype(np.float64) @ st
+    return out
+
+
 def _quantiles(values: Array, confidence: float) -> tuple[float, float]:
     """Percentile interval of the finite values (NaN if there is none)."""
     v = values[np.isfinite(values)]
@@ -402,6 +415,7 @@ def fit_vs(
     *,
     by: Names = "p",
     blocks: Names = None,
+    clusters: Names = None,
     n_boot: int = 1000,
     confidence: float = 0.95,
     seed: Seed = 0,
@@ -421,6 +435,11 @@ def fit_vs(
     blocks : column(s) naming the independent units within a group (``"seed"``, or strain
         blocks from :func:`strain_blocks`); the bootstrap resamples the units of each group
         (its rows if None) and pools their rows into the group's means
+    clusters : column(s), among ``blocks``, of the clusters that hold the units (``"seed"``
+        where the units are the strain blocks of each seed's run): the bootstrap then
+        resamples the clusters of each group, then the units of each drawn cluster. Blocks
+        of one run share its fluctuations slower than a block; the clusters carry that
+        scatter into the intervals, which a flat bootstrap over the blocks misses
     n_boot, confidence, seed : as in :func:`power_law_fit`
 
     Returns
@@ -432,8 +451,9 @@ def fit_vs(
     """
     _boot_options(n_boot, confidence)
     df = _frame(data)
-    keys, units = _names(by), _names(blocks)
+    keys, units, nest = _names(by), _names(blocks), _names(clusters)
     _check(len(keys) > 0, "by", by, "one or more column names")
+    _check(set(nest) <= set(units), "clusters", clusters, f"columns among blocks = {units}")
     _require(df, [*keys, *units])
     xe, ye = _expr(x, df, "x").cast(pl.Float64), _expr(y, df, "y").cast(pl.Float64)
     df = df.select(*keys, *units, xe.alias("_x"), ye.alias("_y")).filter(_finite("_x", "_y"))
@@ -442,14 +462,19 @@ def fit_vs(
     per_unit = df.group_by([*keys, *units]).agg(
         sx=pl.col("_x").sum(), sy=pl.col("_y").sum(), n=pl.len().cast(pl.Float64)
     )
-    groups = per_unit.sort([*keys, *units]).group_by(keys, maintain_order=True).agg(pl.col("sx", "sy", "n"))
+    groups = per_unit.sort([*keys, *units]).group_by(keys, maintain_order=True).agg(pl.col("sx", "sy", "n", *nest))
     groups = groups.sort(keys)
     _check(groups.height >= 2, "by", by, "columns with at least 2 groups of finite rows")
     rng = np.random.default_rng(seed)
     means = []  # per group: (1 + n_boot, 2), the means and their bootstrap
     for row in groups.iter_rows(named=True):
         stats = np.column_stack([row["sx"], row["sy"], row["n"]])
-        sums = np.vstack([stats.sum(axis=0), _resample_sums(stats, n_boot, rng)])
+        if nest:
+            label = np.unique(np.column_stack([np.asarray(row[c]).astype(str) for c in nest]), axis=0, return_inverse=True)[1].ravel()
+            boot = _resample_nested([stats[label == c] for c in range(int(label.max()) + 1)], n_boot, rng)
+        else:
+            boot = _resample_sums(stats, n_boot, rng)
+        sums = np.vstack([stats.sum(axis=0), boot])
         means.append(sums[:, :2] / sums[:, 2:])
     mean = np.stack(means, axis=1)  # (1 + n_boot, G, 2)
     for j, column in enumerate((x, y)):

@@ -10,9 +10,10 @@ It runs (or resumes) the sweep, then :func:`analyse` writes::
                                                  beside the seed's prediction
     DIR/figures/*.png                            Figs. 1-3 and the rest (matplotlib)
 
-Fits are of per-pressure means, with 95 % intervals from a bootstrap over independent
-units within each pressure: strain blocks of each run (10 per run), and runs of different
-seeds. Singular collisions (no linear response) drop out of the response observables.
+Fits are of per-pressure means, with 95 % intervals from a two-stage bootstrap within each
+pressure: over its runs (seeds), then over the strain blocks of each drawn run (10 per
+run), so that a run's fluctuations slower than its blocks count as the seeds' scatter.
+Singular collisions (no linear response) drop out of the response observables.
 """
 
 from __future__ import annotations
@@ -99,7 +100,8 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     if "p" not in coll.columns:
         raise InputError(f"invalid out = {str(out)!r}: allowed is the folder of a sweep that varies p")
     run_keys = ["p", *[k for k in coll.columns if k in ("seed", "n", "dim")]]
-    units = [k for k in run_keys if k != "p"] + ["block"]
+    runs = [k for k in run_keys if k != "p"]  # a run's blocks share its slow fluctuations
+    units = [*runs, "block"]
     # δz is undefined where every particle is a rattler (logs written before this hold 2D there)
     no_network = pl.when(pl.col("z_rattler_free") > 0).then(pl.col("delta_z"))
     coll = _blocks(coll.sort([*run_keys, "strain"]), run_keys).with_columns(
@@ -116,7 +118,7 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     ts = ts.with_columns(delta_z_raw=2.0 * dim - pl.col("z"))
 
     def fit(data: pl.DataFrame, x: str, y: str) -> an.FitVs:
-        return an.fit_vs(data, x, y, by="p", blocks=units)
+        return an.fit_vs(data, x, y, by="p", blocks=units, clusters=runs or None)
 
     fits: dict[str, an.FitVs] = {
         "delta_z ~ p": fit(ts, "pressure", "delta_z"),

@@ -127,11 +127,12 @@ def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
         for col in heads:
             rows.setdefault(col, []).append(f"{np.mean(heads[col]):.4g} → {np.mean(tails[col]):.4g}")
     fits: dict[str, list[object]] = {"quantity": list(WINDOW_FITS)}
-    units = [k for k in runs if k != "p"] + ["block"]
+    clusters = [k for k in runs if k != "p"]
+    units = [*clusters, "block"]
     for label, frac in (("whole run", 1.0), ("last half", 0.5), ("last fifth", 1 / FIFTH)):
         data = {"timeseries": _tails(ts, frac, runs), "collisions": _tails(coll, frac, runs)}
         fits[label] = [
-            _interval(an.fit_vs(data[table], x, y, by="p", blocks=units).fit.to_pylist()[0])
+            _interval(an.fit_vs(data[table], x, y, by="p", blocks=units, clusters=clusters or None).fit.to_pylist()[0])
             for table, x, y in WINDOW_FITS.values()
         ]
     return pa.table(rows), pa.table(fits)

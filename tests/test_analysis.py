@@ -144,6 +144,34 @@ def test_fit_vs_block_bootstrap_covers_truth_and_row_bootstrap_does_not():
     assert covered["seed"] / 60 >= 0.85 and covered[None] / 60 < 0.7
 
 
+def test_fit_vs_clusters_carry_the_scatter_of_seeds_that_blocks_of_one_run_miss():
+    # a run's blocks share its offset (a fluctuation slower than the run): the standard error
+    # of a pressure's mean is then that of the seed offsets, sigma_run / sqrt(seeds)
+    seeds, blocks, sigma_run, sigma_block = 8, 10, 0.1, 0.01
+    ratio: dict[bool, list[float]] = {True: [], False: []}
+    for draw in range(40):
+        rng = np.random.default_rng(300 + draw)
+        rows = [(p, s, b, p**-0.3 * np.exp(off + sigma_block * rng.standard_normal()))
+                for p in (10.0, 100.0) for s in range(seeds) for off in [sigma_run * rng.standard_normal()] for b in range(blocks)]
+        df = pl.DataFrame(rows, schema=["p", "seed", "block", "delta_z"], orient="row")
+        truth = df.group_by("p", "seed").agg(pl.col("delta_z").mean()).group_by("p").agg(
+            pl.col("delta_z").std() / math.sqrt(seeds)).sort("p")["delta_z"].to_numpy()
+        for nested in ratio:
+            means = A.fit_vs(df, "p", "delta_z", blocks=["seed", "block"], clusters="seed" if nested else None, n_boot=400).means
+            ratio[nested].extend(means["y_sem"].to_numpy() / truth)
+    # the two-stage bootstrap: sqrt((seeds - 1) / seeds) of the truth, plus the blocks' share
+    assert 0.8 < np.median(ratio[True]) < 1.05
+    # the flat one over the 80 blocks: about sigma_run / sqrt(80), a third of it
+    assert np.median(ratio[False]) < 0.45
+    # one cluster per group: the flat bootstrap over its units
+    one_seed = df.filter(pl.col("seed") == 0)
+    flat = A.fit_vs(one_seed, "p", "delta_z", blocks=["seed", "block"], n_boot=4000, seed=1).means["y_sem"].to_numpy()
+    nested_one = A.fit_vs(one_seed, "p", "delta_z", blocks=["seed", "block"], clusters="seed", n_boot=4000, seed=2).means["y_sem"].to_numpy()
+    np.testing.assert_allclose(nested_one, flat, rtol=0.08)
+    with pytest.raises(InputError, match=r"invalid clusters = 'run': allowed is columns among blocks = \['seed', 'block'\]"):
+        A.fit_vs(df, "p", "delta_z", blocks=["seed", "block"], clusters="run")
+
+
 def test_fit_vs_rejects_bad_input():
     df = synthetic_collisions(np.random.default_rng(6), n_per_seed=10)
     with pytest.raises(InputError, match=r"invalid y column = 'nope': allowed is one of \['p', 'seed'"):
