@@ -121,6 +121,11 @@ def _summary(d: dict[str, object]) -> str:
         t: dict[str, object] = st["stationarity"]  # type: ignore[assignment]
         verdict = "stationary after" if t.get("passed") else "not stationary at the cap,"
         lines.insert(2, f"equilibration: {verdict} {float(t.get('strain', 0.0)):.4g} strain ({t.get('tests')} tests{_worst(t.get('last_test'))})")  # type: ignore[arg-type]
+    if isinstance(st.get("recorded_stationarity"), dict):
+        t = st["recorded_stationarity"]  # type: ignore[assignment]
+        verdict = "passes the test" if t.get("passed") else "has not passed the test"
+        lines.insert(len(lines) - 2, f"recorded window: {verdict} over {float(t.get('window') or 0.0):.4g} strain "  # type: ignore[arg-type]
+                     f"({t.get('tests')} tests{_worst(t.get('last_test'))})")
     rows: dict[str, int] = d["rows"]  # type: ignore[assignment]
     lines += [f"  {name:<22} {n:>10} rows" for name, n in rows.items()]
     return "\n".join(lines)

@@ -225,6 +225,11 @@ class _Run:
             name: _Table(table_dir(out, name), md, scene.run.flush_rows, parts.get(name, 0)) for name in wanted
         }
         self.n_collisions: int = meta.get("n_collisions", 0)
+        # the recorded window's stationarity tests (run.stationary), on its timeseries samples
+        from .analysis import STATIONARY_COLUMNS
+
+        self.series: dict[str, list[float]] = meta.get("series") or {k: [] for k in ("strain", *STATIONARY_COLUMNS)}
+        self.tests: list[dict[str, Any]] = meta.get("stationarity_tests", [])
         # open velocity-correlation windows: origin strain -> V_na at the origin
         self.vc_refs: dict[float, np.ndarray] = {float(k): np.asarray(v) for k, v in meta.get("vc_refs", {}).items()}
         c = obs.collisions
@@ -280,9 +285,36 @@ class _Run:
             self._velocity_correlation(t)
 
     def enough(self) -> bool:
-        """Whether the run has logged the collisions its scene asks for (``run.collisions``)."""
+        """Whether the run has logged the collisions its scene asks for (``run.collisions``)
+        and, with ``run.stationary``, its recorded window passes the stationarity test."""
         n = self.scene.run.collisions
-        return n is not None and self.n_collisions >= n
+        if n is not None and self.n_collisions < n:
+            return False
+        if not self.scene.run.stationary:
+            return n is not None
+        if self.tests and self.tests[-1]["passed"]:
+            return True
+        s = self.series["strain"]
+        span = s[-1] - s[0] if s else 0.0
+        if len(s) < 10 or (self.tests and span < math.sqrt(2.0) * self.tests[-1]["window"] * (1 - 1e-9)):
+            return False
+        import polars as pl
+
+        from .analysis import stationarity_test
+
+        pr = self.scene.prepare
+        t = stationarity_test(pl.DataFrame({k: np.asarray(v) for k, v in self.series.items()}),
+                              tolerance=pr.stationary_tolerance, factor=pr.stationary_factor).to_pylist()[0]
+        self.tests.append({k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in t.items()})
+        return bool(t["passed"])
+
+    def recorded_stationarity(self) -> dict[str, Any]:
+        """For ``status.json``: the last test of the recorded window (``run.stationary``)."""
+        if not self.scene.run.stationary:
+            return {}
+        t = self.tests[-1] if self.tests else {}
+        return {"recorded_stationarity": {"passed": bool(t.get("passed", False)), "window": t.get("window"),
+                                          "tests": len(self.tests), "last_test": t}}
 
     def checkpoint_due(self, t: float) -> bool:
         return _on_grid(t, self.scene.run.checkpoint_every) or t >= self.scene.run.strain * (1 - 1e-12)
@@ -349,7 +381,11 @@ class _Run:
             self.tables["response_velocities"].append(pa.table(d))
 
     def _timeseries(self) -> None:
-        self.tables["timeseries"].append(pa.table(_state_row(self.sim)))
+        row = _state_row(self.sim)
+        self.tables["timeseries"].append(pa.table(row))
+        if self.scene.run.stationary:
+            for k, v in self.series.items():
+                v.append(float(row[k][0].as_py()))
 
     def _snapshot(self) -> None:
         s = self.sim
@@ -416,6 +452,7 @@ class _Run:
             "n_collisions": self.n_collisions,
             "stats": st.pop("stats"),
             "vc_origins": list(self.vc_refs),
+            **({"series": self.series, "stationarity_tests": self.tests} if self.scene.run.stationary else {}),
         }
         arrays: dict[str, Any] = {k: np.asarray(v) for k, v in st.items()}
         for j, ref in enumerate(self.vc_refs.values()):
@@ -866,7 +903,7 @@ def run_scene(
             if run.checkpoint_due(t) or interrupted or (wall is not None and time.monotonic() - last_checkpoint >= wall):
                 run.checkpoint()
                 last_checkpoint = time.monotonic()
-                status(state="running", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
+                status(state="running", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats(), **run.recorded_stationarity())
             bar.update(sim)
             if interrupted:
                 bar.update(sim, final=True)
@@ -876,7 +913,7 @@ def run_scene(
                 return out
         bar.update(sim, final=True)
         run.checkpoint()
-        status(state="done", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats())
+        status(state="done", strain=sim.strain, collisions=run.n_collisions, stats=sim.stats(), **run.recorded_stationarity())
     finally:
         if old is not None:
             signal.signal(signal.SIGINT, old)

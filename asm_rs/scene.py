@@ -173,6 +173,11 @@ class RunSpec:
     checkpoint_seconds: float | None = None
     #: rows buffered per table before a Parquet part is written
     flush_rows: int = 20000
+    #: the recorded window must pass the stationarity test (``analysis.stationarity_test``
+    #: on its timeseries, at ``prepare.stationary_tolerance`` and ``stationary_factor``):
+    #: once the run has its ``collisions``, it is tested, and after each failed test goes on
+    #: until the window has grown by √2 and is tested again, up to ``strain``
+    stationary: bool = False
 
     _checks = {
         "strain": (_positive, "a finite number > 0"),
@@ -348,6 +353,9 @@ class Scene:
                     f"invalid scene.prepare.equilibration_collisions with {why}: allowed is "
                     "equilibration_strain; the method counts no collisions"
                 )
+        if self.run.stationary and self.observables.timeseries is None:
+            raise InputError("invalid scene.run.stationary = true without observables.timeseries: allowed "
+                             "with a timeseries (the test reads it)")
         if a.projection_tol > a.event_tol:
             raise InputError(
                 f"invalid scene.accuracy.projection_tol = {a.projection_tol!r}: allowed is a number in "

@@ -162,3 +162,62 @@ def test_killed_in_the_stationarity_test_resumes_bit_for_bit(tmp_path):
     assert b["equilibration_resumes"] and a["stationarity"] == b["stationarity"]
     for table in ("timeseries", "collisions"):
         assert pl.read_parquet(ref / table).equals(pl.read_parquet(out / table))
+
+
+def recorded_scene(**run) -> S.Scene:
+    return stationary_scene().with_changes(run={"strain": 6.0, "collisions": 50, "stationary": True, **run})
+
+
+def test_a_recorded_window_goes_on_until_it_passes_the_test(tmp_path):
+    """run.stationary: 50 collisions are about 0.05 strain at 2D N = 64, p = 10, too short for
+    its correlations; the run goes on, testing each √2 longer window, until the recorded
+    timeseries passes the test. The same test on the timeseries as written gives the same."""
+    out = asm_rs.run_scene(recorded_scene(), tmp_path / "r")
+    st = json.loads((out / "status.json").read_text())
+    r = st["recorded_stationarity"]
+    assert st["state"] == "done" and r["passed"] and r["tests"] >= 3
+    ts = pl.read_parquet(out / "timeseries")
+    assert r["window"] == pytest.approx(ts["strain"].max() - ts["strain"].min(), rel=1e-12)
+    again = an.stationarity_test(ts).to_pylist()[0]
+    assert again["passed"] and again["mu_difference"] == pytest.approx(r["last_test"]["mu_difference"], rel=1e-12)
+    from asm_rs.cli import _summary
+
+    assert (f"recorded window: passes the test over {r['window']:.4g} strain ({r['tests']} tests; the last's worst: "
+            in _summary(asm_rs.runner.info(out)))
+    # where the collisions alone would have stopped, the window fails
+    coll = pl.read_parquet(out / "collisions")
+    at = float(coll["strain"][49])
+    assert at < r["window"] / 4 and not an.stationarity_test(ts.filter(pl.col("strain") <= at + 0.005)).to_pylist()[0]["passed"]
+    # without run.stationary: the run stops there (at its first stop with 50 collisions)
+    plain = asm_rs.run_scene(recorded_scene(stationary=False), tmp_path / "p")
+    assert json.loads((plain / "status.json").read_text())["strain"] < at + 0.01
+    assert "recorded_stationarity" not in json.loads((plain / "status.json").read_text())
+
+
+def test_a_recorded_window_that_does_not_pass_ends_at_the_strain_and_says_so(tmp_path):
+    out = asm_rs.run_scene(recorded_scene(strain=0.2), tmp_path / "r")
+    st = json.loads((out / "status.json").read_text())
+    r = st["recorded_stationarity"]
+    assert st["state"] == "done" and st["strain"] == pytest.approx(0.2) and not r["passed"] and r["tests"] >= 1
+    with pytest.raises(InputError, match="invalid scene.run.stationary = true without observables.timeseries"):
+        S.Scene.from_dict({**recorded_scene().to_dict(), "observables": {"collisions": {}}})
+
+
+def test_killed_while_recording_until_stationary_resumes_bit_for_bit(tmp_path):
+    """The recorded samples and tests are in the checkpoint: killed at strain 0.3 (after
+    failed tests), the resumed run takes the same tests and ends where the unbroken one did."""
+    scene = recorded_scene().with_changes(run={"checkpoint_every": 0.05})
+    ref = asm_rs.run_scene(scene, tmp_path / "ref")
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(scene.to_toml())
+    out = tmp_path / "k"
+    env = dict(os.environ, ASM_RS_TEST_SIGNAL_AT="KILL:0.3")
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "run", str(scene_file), "--out", str(out)], env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == -9
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "run", "--resume", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    a, b = (json.loads((d / "status.json").read_text()) for d in (ref, out))
+    assert b["resumes"] and a["recorded_stationarity"] == b["recorded_stationarity"] and a["strain"] == b["strain"]
+    for table in ("timeseries", "collisions"):
+        assert pl.read_parquet(ref / table).equals(pl.read_parquet(out / table))
