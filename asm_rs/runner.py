@@ -228,7 +228,7 @@ class _Run:
         # the recorded window's stationarity tests (run.stationary), on its timeseries samples
         from .analysis import STATIONARY_COLUMNS
 
-        self.series: dict[str, list[float]] = meta.get("series") or {k: [] for k in ("strain", *STATIONARY_COLUMNS)}
+        self.series: dict[str, list[float]] = {k: [] for k in ("strain", *STATIONARY_COLUMNS)}
         self.tests: list[dict[str, Any]] = meta.get("stationarity_tests", [])
         # open velocity-correlation windows: origin strain -> V_na at the origin
         self.vc_refs: dict[float, np.ndarray] = {float(k): np.asarray(v) for k, v in meta.get("vc_refs", {}).items()}
@@ -307,6 +307,13 @@ class _Run:
                               tolerance=pr.stationary_tolerance, factor=pr.stationary_factor).to_pylist()[0]
         self.tests.append({k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in t.items()})
         return bool(t["passed"])
+
+    def read_series(self) -> None:
+        """The recorded samples so far, from the timeseries written up to the checkpoint (on
+        a resume: the run may have recorded without ``run.stationary`` before)."""
+        if self.scene.run.stationary and any(self.tables["timeseries"].dir.glob("part-*.parquet")):
+            t = pq.read_table(self.tables["timeseries"].dir, columns=list(self.series)).sort_by("strain")
+            self.series = {k: t[k].to_pylist() for k in self.series}
 
     def recorded_stationarity(self) -> dict[str, Any]:
         """For ``status.json``: the last test of the recorded window (``run.stationary``)."""
@@ -452,7 +459,7 @@ class _Run:
             "n_collisions": self.n_collisions,
             "stats": st.pop("stats"),
             "vc_origins": list(self.vc_refs),
-            **({"series": self.series, "stationarity_tests": self.tests} if self.scene.run.stationary else {}),
+            **({"stationarity_tests": self.tests} if self.scene.run.stationary else {}),
         }
         arrays: dict[str, Any] = {k: np.asarray(v) for k, v in st.items()}
         for j, ref in enumerate(self.vc_refs.values()):
@@ -809,7 +816,7 @@ def run_scene(
 
     if resume and (out / "checkpoint.npz").is_file():
         st = json.loads((out / "status.json").read_text())
-        if st.get("state") == "done":
+        if st.get("state") == "done" and finished(scene, st):
             if progress:
                 sys.stderr.write(f"the run in {out} is done (strain {st.get('strain', 0.0):.6g}); nothing to resume\n")
             return out
@@ -817,6 +824,7 @@ def run_scene(
         run = _Run(scene, out, sim, meta["parts"], meta)
         for table in run.tables.values():
             table.truncate()
+        run.read_series()
         wall0, cpu0 = spent(st)
         status(**{**st, "resumes": [*st.get("resumes", []), sim.strain]})
     else:
@@ -918,6 +926,22 @@ def run_scene(
         if old is not None:
             signal.signal(signal.SIGINT, old)
     return out
+
+
+def finished(scene: Scene, st: dict[str, Any]) -> bool:
+    """Whether a run with the status ``st`` has all that ``scene`` asks for: a done run whose
+    scene now asks for more strain, collisions or a recorded window that passes the test
+    (``run.strain``, ``run.collisions``, ``run.stationary`` changed after it ended) resumes."""
+    if st.get("state") != "done":
+        return False
+    r = scene.run
+    if float(st.get("strain", 0.0)) >= r.strain * (1 - 1e-12):
+        return True
+    if r.collisions is not None and int(st.get("collisions", 0)) < r.collisions:
+        return False
+    if r.stationary:
+        return bool((st.get("recorded_stationarity") or {}).get("passed"))
+    return r.collisions is not None
 
 
 def _main_thread() -> bool:

@@ -32,6 +32,9 @@ Runs go to local processes by default, or to a Dask distributed cluster (``clien
 ``distributed.Client`` or a scheduler address); workers must see ``DIR`` on a shared file
 system. Running a sweep again skips finished runs, resumes unfinished ones from their last
 checkpoint and retries failed ones; a failed run is recorded with its error and the others go on.
+The same sweep with other run lengths (``run.strain``, ``run.collisions``, ``run.stationary``)
+extends it: each run folder takes the new lengths, and a finished run that now has less than
+they ask for resumes from its end, bit for bit with a run made that long at once.
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ import pyarrow as pa
 
 from .errors import InputError, MissingDependencyError
 from ._progress import mmss, progress_line
-from .runner import _status, _write_atomic, info, run_scene
+from .runner import _status, _write_atomic, finished, info, run_scene
 from .scene import Scene, _toml_value, tomllib
 
 __all__ = ["Sweep", "sweep", "sweep_info", "scan", "ALIASES"]
@@ -219,6 +222,10 @@ class Sweep:
             chained.append(r)
         return chained
 
+    def with_lengths(self, run: Any) -> Sweep:
+        """The same sweep with the run lengths (:data:`RUN_LENGTHS`) of ``run``, a RunSpec."""
+        return Sweep(_with_lengths(self.template, run), self.vary, self.ladder, self.ladder_stride)
+
     def to_toml(self) -> str:
         """The sweep with its template inline (read back by :meth:`from_dict` to an equal sweep)."""
         vary = "\n".join(f"{json.dumps(k)} = [{', '.join(_toml_value(v) for v in vals)}]" for k, vals in self.vary)
@@ -227,6 +234,27 @@ class Sweep:
         head += f"ladder_stride = {self.ladder_stride}\n" if self.ladder_stride != 1 else ""
         head += "\n" if head else ""
         return f"{head}[vary]\n{vary}\n\n{body}\n"
+
+
+#: The run fields a sweep may change and keep its runs: how long each one records.
+RUN_LENGTHS = ("strain", "collisions", "stationary")
+
+
+def _extend(out: Path, old: Sweep, new: Sweep) -> None:
+    """Gives every run folder of ``old`` the run lengths of ``new`` (its scene.toml), so that
+    runs which now have less than they ask for resume from their last checkpoint. On a ladder,
+    a run that had started from the end of an extended run keeps that start."""
+    for r in old.runs():
+        path = out / "runs" / r.path / "scene.toml"
+        if path.is_file():
+            text = _with_lengths(Scene.load(path), new.template.run).to_toml()
+            _write_atomic(path, lambda p: p.write_text(text, encoding="utf-8"))
+
+
+def _with_lengths(scene: Scene, run: Any) -> Scene:
+    d = scene.to_dict()
+    d["run"] = {k: v for k, v in {**d["run"], **{k: getattr(run, k) for k in RUN_LENGTHS}}.items() if v is not None}
+    return Scene.from_dict(d)
 
 
 def _assign(d: dict[str, Any], field: str, value: Any, where: str) -> str:
@@ -254,7 +282,7 @@ def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
     out = Path(run_dir)
     t0 = time.perf_counter()
     status = _read_json(out / "status.json")
-    if status.get("state") == "done":
+    if finished(Scene.from_toml(scene_toml), status):
         return {**status, "skipped": True, "wall_s": 0.0, "rows": _rows(out)}
     _interrupted.clear()
     _running.set()
@@ -320,11 +348,15 @@ def sweep(
     runs = sw.runs()
     text = sw.to_toml()
     if (out / "sweep.toml").is_file():
-        if Sweep.from_dict(tomllib.loads((out / "sweep.toml").read_text())).to_toml() != text:
-            raise InputError(
-                f"invalid out = {str(out)!r}: it holds another sweep; allowed is the same sweep "
-                "(to resume it) or a new folder"
-            )
+        old = Sweep.from_dict(tomllib.loads((out / "sweep.toml").read_text()))
+        if old.to_toml() != text:
+            if old.with_lengths(sw.template.run).to_toml() != text:
+                raise InputError(
+                    f"invalid out = {str(out)!r}: it holds another sweep; allowed is the same sweep "
+                    f"(to resume it), the same with other run lengths ({', '.join(f'run.{k}' for k in RUN_LENGTHS)}: "
+                    "to extend it) or a new folder"
+                )
+            _extend(out, old, sw)
     elif out.exists() and any(out.iterdir()):
         raise InputError(f"invalid out = {str(out)!r}: the folder exists and is not empty; allowed is a new or empty folder")
     out.mkdir(parents=True, exist_ok=True)
@@ -334,7 +366,7 @@ def sweep(
     todo = []
     for r in runs:
         st = _read_json(out / "runs" / r.path / "status.json")
-        if st.get("state") == "done":
+        if finished(r.scene, st):
             results[r.path] = {**st, "skipped": True, "wall_s": 0.0, "rows": _rows(out / "runs" / r.path)}
         else:
             todo.append(r)
@@ -374,7 +406,9 @@ def _drive_loop(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[
     restarts, broken = 0, False
     while pending or flying:
         for path, r in list(pending.items()):
-            before = results.get(r.after or "", {}).get("state") if r.after else "done"
+            # a run that has its start (a resume, or an extension) waits for nothing
+            waits = r.after and not any((out / "runs" / path / f).is_file() for f in ("checkpoint.npz", "equilibration.npz"))
+            before = results.get(r.after or "", {}).get("state") if waits else "done"
             if before == "done" and len(flying) < backend.slots:
                 flying[backend.submit(_run_one, str(out / "runs" / path), r.scene.to_toml(), path)] = r
                 del pending[path]

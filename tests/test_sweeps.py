@@ -97,6 +97,33 @@ def test_sweep_again_skips_finished_runs(local_sweep):
         asm_rs.sweep(TEMPLATE, {"p": [30.0]}, out)
 
 
+def test_a_sweep_with_longer_runs_extends_them_bit_for_bit(tmp_path):
+    """The same sweep with another run.strain (a run length) resumes each finished run from
+    its end: its tables are those of runs made that long at once. Other changes are refused."""
+    short, long = TEMPLATE, TEMPLATE.with_changes(run={"strain": 0.2})
+    asm_rs.sweep(short, VARY, tmp_path / "s", processes=2)
+    again = asm_rs.sweep(long, VARY, tmp_path / "s", processes=2).to_pylist()
+    assert all(r["state"] == "done" and not r["skipped"] and r["strain"] == pytest.approx(0.2) for r in again)
+    asm_rs.sweep(long, VARY, tmp_path / "direct", processes=2)
+    for r in again:
+        path = f"p={r['p']!r}/seed={r['seed']}"
+        assert_tables_identical(tables_of(tmp_path / "s", path), tables_of(tmp_path / "direct", path))
+        st = json.loads((tmp_path / "s" / "runs" / path / "status.json").read_text())
+        assert st["resumes"] == [pytest.approx(0.1)]
+        assert asm_rs.Scene.load(tmp_path / "s" / "runs" / path / "scene.toml").run.strain == 0.2
+    assert (tmp_path / "s" / "sweep.toml").read_text() == (tmp_path / "direct" / "sweep.toml").read_text()
+    with pytest.raises(asm_rs.InputError, match=r"another sweep; allowed is the same sweep \(to resume it\), the same "
+                                                r"with other run lengths \(run.strain, run.collisions, run.stationary: to extend it\)"):
+        asm_rs.sweep(long.with_changes(run={"chunk": 0.02}), VARY, tmp_path / "s")
+    # on a ladder, an extended rung keeps the start it had from the rung below
+    ladder = {"p": [30.0, 100.0]}
+    asm_rs.sweep(asm_rs.Sweep.build(short, ladder, ladder="p"), out=tmp_path / "l", processes=2)
+    before = pl.read_parquet(tmp_path / "l" / "timeseries" / "p=100.0")
+    asm_rs.sweep(asm_rs.Sweep.build(long, ladder, ladder="p"), out=tmp_path / "l", processes=2)
+    after = pl.read_parquet(tmp_path / "l" / "timeseries" / "p=100.0")
+    assert after.height > before.height and after.head(before.height).equals(before)
+
+
 def test_failed_run_is_recorded_and_the_others_finish(tmp_path):
     # N = 3 cannot carry the pressure: that run fails while preparing
     summary = asm_rs.sweep(TEMPLATE, {"n": [3, 32]}, tmp_path / "s", processes=1).to_pylist()
