@@ -473,7 +473,8 @@ def sweep_info(out: str | Path) -> pa.Table:
     it starts from on a ladder), ``state``, ``strain`` and ``collisions`` of the run, the
     stationary equilibration (``stationary``: passed, failed at its cap, or null while under
     way or for another equilibration; ``equilibration_strain``, the strain it took or has
-    taken so far; ``tests``) and ``wall_hours`` and ``cpu_hours`` (summed over resumes; the
+    taken so far; ``tests``), ``recorded_stationary`` (whether the recorded window passes
+    the test, with ``run.stationary``: null without, or before its first test) and ``wall_hours`` and ``cpu_hours`` (summed over resumes; the
     CPU time of a status written before it was recorded is its wall time)."""
     out = Path(out)
     if not (out / "sweep.toml").is_file():
@@ -496,6 +497,7 @@ def sweep_info(out: str | Path) -> pa.Table:
             "stationary": t.get("passed") if t else None,
             "equilibration_strain": float(t["strain"]) if t else st.get("equilibration_strain"),
             "tests": t.get("tests", st.get("tests")) if t or "tests" in st else None,
+            "recorded_stationary": (st.get("recorded_stationarity") or {}).get("passed"),
             "wall_hours": float(st.get("wall_seconds", 0.0)) / 3600,
             "cpu_hours": float(st.get("cpu_seconds", st.get("wall_seconds", 0.0))) / 3600,
         })

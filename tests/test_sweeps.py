@@ -112,6 +112,12 @@ def test_a_sweep_with_longer_runs_extends_them_bit_for_bit(tmp_path):
         assert st["resumes"] == [pytest.approx(0.1)]
         assert asm_rs.Scene.load(tmp_path / "s" / "runs" / path / "scene.toml").run.strain == 0.2
     assert (tmp_path / "s" / "sweep.toml").read_text() == (tmp_path / "direct" / "sweep.toml").read_text()
+    # and on until each recorded window passes the stationarity test, or to the new strain
+    asm_rs.sweep(long.with_changes(run={"strain": 0.3, "stationary": True}), VARY, tmp_path / "s", processes=2)
+    for r in asm_rs.sweep_info(tmp_path / "s").to_pylist():
+        st = json.loads((tmp_path / "s" / "runs" / f"p={r['p']!r}/seed={r['seed']}" / "status.json").read_text())
+        assert r["state"] == "done" and r["recorded_stationary"] is st["recorded_stationarity"]["passed"]
+        assert st["recorded_stationarity"]["tests"] >= 1 and (r["recorded_stationary"] or r["strain"] == pytest.approx(0.3))
     with pytest.raises(asm_rs.InputError, match=r"another sweep; allowed is the same sweep \(to resume it\), the same "
                                                 r"with other run lengths \(run.strain, run.collisions, run.stationary: to extend it\)"):
         asm_rs.sweep(long.with_changes(run={"chunk": 0.02}), VARY, tmp_path / "s")
@@ -317,7 +323,7 @@ def test_pressure_ladder_starts_each_run_from_the_previous_pressure(tmp_path):
     for r in info:
         st = json.loads((tmp_path / "s" / "runs" / f"seed={r['seed']}/p={r['p']!r}" / "status.json").read_text())
         assert r["state"] == "done" and r["collisions"] == st["collisions"] and r["strain"] == st["strain"]
-        assert r["wall_hours"] == pytest.approx(st["wall_seconds"] / 3600) and r["stationary"] is None
+        assert r["wall_hours"] == pytest.approx(st["wall_seconds"] / 3600) and r["stationary"] is r["recorded_stationary"] is None
         assert r["cpu_hours"] == pytest.approx(st["cpu_seconds"] / 3600)
     r = subprocess.run([sys.executable, "-m", "asm_rs", "info", str(tmp_path / "s")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "| 2 | 100 | seed=2/p=10.0 | done |" in r.stdout and "6 of 6 runs done" in r.stdout
