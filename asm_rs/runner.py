@@ -811,8 +811,10 @@ def run_scene(
                 cpu_seconds=round(cpu0 + time.process_time() - c_start, 3), **kw)
 
     def spent(st: dict[str, Any]) -> tuple[float, float]:
-        """The times an earlier status recorded, taken out of it."""
-        return float(st.pop("wall_seconds", 0.0)), float(st.pop("cpu_seconds", 0.0))
+        """The times an earlier status recorded, taken out of it (a status written before
+        the CPU time was recorded: its wall time)."""
+        wall = float(st.pop("wall_seconds", 0.0))
+        return wall, float(st.pop("cpu_seconds", wall))
 
     if resume and (out / "checkpoint.npz").is_file():
         st = json.loads((out / "status.json").read_text())

@@ -360,3 +360,24 @@ def test_one_event_schema_in_events_and_the_collisions_table(full_run):
     sim.run(0.005)
     later = pl.from_arrow(sim.events()).filter(pl.col("kind") == "collision")
     assert later["collision"].min() == coll.height  # numbers go on counting after a take
+
+
+def test_a_finished_run_whose_scene_asks_for_more_resumes_from_its_end(tmp_path):
+    """run.strain raised in a finished run's scene.toml: resume goes on from its end, and
+    the CPU time of a status written before it was recorded starts from the wall time."""
+    short = SCENE.with_changes(run={"strain": 0.1})
+    out = asm_rs.run_scene(short, tmp_path / "r")
+    st = json.loads((out / "status.json").read_text())
+    st.pop("cpu_seconds")
+    st["wall_seconds"] = 1000.0
+    (out / "status.json").write_text(json.dumps(st))
+    assert asm_rs.run_scene(None, out, resume=True) == out  # finished: nothing to do
+    assert json.loads((out / "status.json").read_text()) == st
+    (out / "scene.toml").write_text(SCENE.with_changes(run={"strain": 0.2}).to_toml())
+    asm_rs.run_scene(None, out, resume=True)
+    again = json.loads((out / "status.json").read_text())
+    assert again["state"] == "done" and again["strain"] == pytest.approx(0.2) and again["resumes"] == [pytest.approx(0.1)]
+    assert again["cpu_seconds"] >= 1000.0 and again["wall_seconds"] >= 1000.0
+    whole = asm_rs.run_scene(SCENE.with_changes(run={"strain": 0.2}), tmp_path / "whole")
+    for table in ("collisions", "timeseries"):
+        assert pl.read_parquet(out / table).equals(pl.read_parquet(whole / table))
