@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -173,6 +174,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     rp.set_defaults(func=_reproduce)
     a = ap.parse_args(argv)
     _quiet = bool(getattr(a, "quiet", False))
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        # started in the background by a script (`asm-rs sweep ... &`) or under nohup, which
+        # leave SIGINT ignored: `kill -INT` stops a run or sweep as Ctrl-C does (it saves)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         code = int(a.func(a))
         sys.stdout.flush()  # here, so that a closed pipe is caught below

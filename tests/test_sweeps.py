@@ -186,7 +186,7 @@ def _alive(pid):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("phase, stop", [("running", "TERM"), ("equilibrating", "TERM"), ("equilibrating", "INT"),
-                                         ("equilibrating", "GROUP")])
+                                         ("equilibrating", "GROUP"), ("running", "INT_IGNORED")])
 def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase, stop):
     """The sweep's driver is killed (SIGTERM, as a batch system ends a job) while its run
     runs, or while it equilibrates to stationarity: its worker stops the run as at Ctrl-C,
@@ -194,7 +194,8 @@ def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase, stop):
     that run from where it stopped. Killed, the driver starts with SIGINT ignored, as
     `asm-rs sweep ... &` from a script or under `nohup` leaves it and its workers. Sent
     SIGINT alone (not its workers), it passes it on to them and exits with 130 once their
-    runs have saved; so it does after Ctrl-C in a terminal, SIGINT to its process group."""
+    runs have saved; so it does after Ctrl-C in a terminal, SIGINT to its process group, and
+    `kill -INT` when it was started with SIGINT ignored."""
     if phase == "running":
         scene = TEMPLATE.with_changes(run={"strain": 3.0, "checkpoint_every": 1.0})
     else:  # a test that cannot pass (tolerance 1e-9 SE) equilibrates to its strain limit
@@ -205,7 +206,7 @@ def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase, stop):
     (tmp_path / "sweep.toml").write_text('scene = "template.toml"\n[vary]\nseed = [1]\n')
     cmd = [sys.executable, "-m", "asm_rs", "sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "s"), "--processes", "1", "-q"]
     status = tmp_path / "s" / "runs" / "seed=1" / "status.json"
-    sigint = signal.SIG_IGN if stop == "TERM" else signal.SIG_DFL
+    sigint = signal.SIG_IGN if stop in ("TERM", "INT_IGNORED") else signal.SIG_DFL
     driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                               preexec_fn=lambda: signal.signal(signal.SIGINT, sigint), start_new_session=stop == "GROUP")
     t0 = time.monotonic()
@@ -218,9 +219,9 @@ def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase, stop):
     if stop == "GROUP":
         os.killpg(driver.pid, signal.SIGINT)
     else:
-        driver.send_signal(getattr(signal, f"SIG{stop}"))
+        driver.send_signal(getattr(signal, f"SIG{stop.split('_')[0]}"))
     _, err = driver.communicate(timeout=30)
-    if stop in ("INT", "GROUP"):
+    if stop in ("INT", "GROUP", "INT_IGNORED"):
         assert driver.returncode == 130 and "the same command resumes them" in err and "Traceback" not in err
     t0 = time.monotonic()
     while any(_alive(w) for w in workers):  # the equilibration alone would take ~15 s
