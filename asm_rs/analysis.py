@@ -1057,7 +1057,8 @@ def stationarity_test(
     pyarrow.Table
         Per group: ``by...``, ``passed``, ``window`` (the strain spanned), ``n_samples``,
         ``decorrelation_strain``, ``decorrelated`` and, per column c, ``c_difference`` (|B − A|
-        in its standard error) and ``c_trend`` (B's slope in its standard error).
+        in its standard error), ``c_trend`` (B's slope in its standard error) and
+        ``c_decorrelation_strain`` (its integrated autocorrelation strain over the window).
     """
     _check(math.isfinite(tolerance) and tolerance > 0, "tolerance", tolerance, "a finite number > 0")
     _check(math.isfinite(factor) and factor > 0, "factor", factor, "a finite number > 0")
@@ -1097,13 +1098,15 @@ def stationarity_test(
             diff, trend = _z(float(b.mean() - a.mean()), se), _z(slope, se_slope)
             row[f"{c}_difference"], row[f"{c}_trend"] = diff, trend
             ok = ok and diff <= tolerance and trend <= tolerance
-            tau = max(tau, _integrated_autocorrelation(x) * span / (s.size - 1))
+            tau_c = _integrated_autocorrelation(x) * span / (s.size - 1)
+            row[f"{c}_decorrelation_strain"] = tau_c
+            tau = max(tau, tau_c)
         row["decorrelation_strain"] = tau
         row["decorrelated"] = span >= factor * tau
         row["passed"] = bool(ok and row["decorrelated"])
         rows.append(row)
     order = [*keys, "passed", "window", "n_samples", "decorrelation_strain", "decorrelated",
-             *(f"{c}_{t}" for c in columns for t in ("difference", "trend"))]
+             *(f"{c}_{t}" for c in columns for t in ("difference", "trend", "decorrelation_strain"))]
     return pl.DataFrame(rows).select(order).with_columns(pl.col("n_samples").cast(pl.Int64)).to_arrow()
 
 

@@ -16,6 +16,8 @@
   exponents fitted on the whole runs, their last half and their last fifth (10 strain blocks
   of each run's window; the bootstrap resamples seeds and blocks). A stationary run gives
   the same numbers in each.
+- **Correlation strains over the recorded windows**: each quantity of the stationarity
+  test's integrated autocorrelation strain, also in units of 5/p (the test's first window).
 - **Bucklers**: θ with the contacts of network particles that have exactly D + 1 contacts
   left out, beside θ of all the network's contacts.
 """
@@ -98,6 +100,24 @@ WINDOW_FITS = {
     "rms_vna ~ p": ("collisions", "pressure", "rms_vna"),
 }
 FIFTH = 5
+
+
+def correlation_strains(out: Path) -> pa.Table:
+    """Per pressure, over each run's recorded window: the integrated autocorrelation strain of
+    each quantity of the stationarity test (mean over the runs, and in units of 5/p, the
+    test's first window), the window, and how many runs' windows pass the test."""
+    ts = asm_rs.scan(out, "timeseries").collect()
+    runs = ["p", *[k for k in ("seed", "n", "dim") if k in ts.columns]]
+    t = pl.from_arrow(an.stationarity_test(ts, by=runs))
+    assert isinstance(t, pl.DataFrame)
+    taus = [f"{c}_decorrelation_strain" for c in an.STATIONARY_COLUMNS]
+    return (
+        t.group_by("p").agg(runs=pl.len(), passed=pl.col("passed").sum(), window=pl.col("window").mean(), *[pl.col(c).mean() for c in taus])
+        .with_columns(*[(pl.col(c) * pl.col("p") / 5.0).alias(c.replace("decorrelation_strain", "in_5/p")) for c in taus])
+        .rename({c: c.replace("_decorrelation_strain", "") for c in taus})
+        .select("p", "runs", "passed", "window", *an.STATIONARY_COLUMNS, *[f"{c}_in_5/p" for c in an.STATIONARY_COLUMNS])
+        .sort("p").to_arrow()
+    )
 
 
 def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
@@ -209,6 +229,10 @@ def main() -> None:
         + an.to_markdown(drifts, digits=4)
         + "\nThe main exponents over the later part of each run:\n\n"
         + an.to_markdown(window_fits)
+        + "\nIntegrated autocorrelation strains over the recorded windows (mean over the runs;"
+        " `_in_5/p`: in units of the stationarity test's first window, 5/p; `passed`: runs whose"
+        " window passes the test):\n\n"
+        + an.to_markdown(correlation_strains(args.dir))
         + "\nThe decorrelation strain in collisions (per particle):\n\n"
         + an.to_markdown(decorrelation_in_collisions(per_p, n))
         + f"\nθ of P(f/p) ~ (f/p)^θ, rattler-free forces of the last {N_SNAPSHOTS} snapshots, by the"

@@ -128,6 +128,15 @@ def test_seed_checks_agree_with_the_reproduction(quick, tmp_path):
                         "--out", str(tmp_path / "checks.md")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "| delta_z ~ p |" in (tmp_path / "checks.md").read_text()
+    assert "Integrated autocorrelation strains over the recorded windows" in (tmp_path / "checks.md").read_text()
+    # the correlation strains: the stationarity test's, per run, averaged over a pressure's runs
+    ts = asm_rs.scan(out, "timeseries").collect()
+    keys = ["p", *[k for k in ("seed", "n", "dim") if k in ts.columns]]
+    direct = pl.from_arrow(an.stationarity_test(ts, by=keys)).group_by("p").agg(pl.col("phi_decorrelation_strain").mean(), pl.len()).sort("p")
+    cs = pl.from_arrow(checks.correlation_strains(out))
+    assert cs["p"].to_list() == direct["p"].to_list() and cs["runs"].to_list() == direct["len"].to_list()
+    np.testing.assert_allclose(cs["phi"].to_numpy(), direct["phi_decorrelation_strain"].to_numpy(), rtol=1e-12)
+    np.testing.assert_allclose(cs["phi_in_5/p"].to_numpy(), cs["phi"].to_numpy() * cs["p"].to_numpy() / 5, rtol=1e-12)
 
 
 def _example(name):

@@ -55,6 +55,13 @@ def test_a_window_short_for_its_correlations_is_not_decorrelated():
     """τ = 40 samples over 500: the window is 12 τ, under factor = 20 of them."""
     t = an.stationarity_test(series(np.random.default_rng(2), tau=40.0), factor=20.0).to_pylist()[0]
     assert not t["decorrelated"] and not t["passed"] and t["decorrelation_strain"] > 0.02
+    # per column: only φ slow (as in the runs, where φ is the slowest), and the window's
+    # decorrelation strain is φ's
+    rng = np.random.default_rng(2)
+    df = series(rng).with_columns(phi=pl.Series(ar1(500, 40.0, rng)))
+    t = an.stationarity_test(df, factor=20.0).to_pylist()[0]
+    assert t["decorrelation_strain"] == t["phi_decorrelation_strain"] > 0.02 and not t["decorrelated"]
+    assert all(0.002 < t[f"{c}_decorrelation_strain"] < 0.01 for c in an.STATIONARY_COLUMNS if c != "phi")
 
 
 def test_groups_and_constant_columns():
