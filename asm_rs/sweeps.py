@@ -32,9 +32,10 @@ Runs go to local processes by default, or to a Dask distributed cluster (``clien
 ``distributed.Client`` or a scheduler address); workers must see ``DIR`` on a shared file
 system. Running a sweep again skips finished runs, resumes unfinished ones from their last
 checkpoint and retries failed ones; a failed run is recorded with its error and the others go on.
-The same sweep with other run lengths (``run.strain``, ``run.collisions``, ``run.stationary``)
-extends it: each run folder takes the new lengths, and a finished run that now has less than
-they ask for resumes from its end, bit for bit with a run made that long at once.
+The same sweep with more values (another seed, a pressure at the top of a ladder) or other run
+lengths (``run.strain``, ``run.collisions``, ``run.stationary``) extends it: the new runs are
+made, each run folder takes the new lengths, and a finished run that now has less than they
+ask for resumes from its end, bit for bit with a run made that long at once.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ import pyarrow as pa
 from .errors import InputError, MissingDependencyError
 from ._progress import mmss, progress_line
 from .runner import _status, _write_atomic, finished, info, run_scene
-from .scene import Scene, _toml_value, tomllib
+from .scene import RunSpec, Scene, _toml_value, tomllib
 
 __all__ = ["Sweep", "sweep", "sweep_info", "scan", "ALIASES"]
 
@@ -222,10 +223,6 @@ class Sweep:
             chained.append(r)
         return chained
 
-    def with_lengths(self, run: Any) -> Sweep:
-        """The same sweep with the run lengths (:data:`RUN_LENGTHS`) of ``run``, a RunSpec."""
-        return Sweep(_with_lengths(self.template, run), self.vary, self.ladder, self.ladder_stride)
-
     def to_toml(self) -> str:
         """The sweep with its template inline (read back by :meth:`from_dict` to an equal sweep)."""
         vary = "\n".join(f"{json.dumps(k)} = [{', '.join(_toml_value(v) for v in vals)}]" for k, vals in self.vary)
@@ -240,10 +237,24 @@ class Sweep:
 RUN_LENGTHS = ("strain", "collisions", "stationary")
 
 
+def _grows(old: Sweep, new: Sweep) -> str:
+    """Why ``new`` does not extend ``old`` (empty if it does): it must hold every run of
+    ``old``, each with the same scene but for the run lengths, and may add runs."""
+    runs = {r.path: r for r in new.runs()}
+    base = RunSpec()
+    for r in old.runs():
+        if r.path not in runs:
+            return f"its run {r.path} is not in the new one"
+        if _with_lengths(r.scene, base).to_toml() != _with_lengths(runs[r.path].scene, base).to_toml():
+            return f"its run {r.path} has another scene"
+    return ""
+
+
 def _extend(out: Path, old: Sweep, new: Sweep) -> None:
     """Gives every run folder of ``old`` the run lengths of ``new`` (its scene.toml), so that
-    runs which now have less than they ask for resume from their last checkpoint. On a ladder,
-    a run that had started from the end of an extended run keeps that start."""
+    runs which now have less than they ask for resume from their last checkpoint (the runs
+    ``new`` adds start as new ones). On a ladder, a run that had started from the end of an
+    extended run keeps that start."""
     for r in old.runs():
         path = out / "runs" / r.path / "scene.toml"
         if path.is_file():
@@ -350,11 +361,12 @@ def sweep(
     if (out / "sweep.toml").is_file():
         old = Sweep.from_dict(tomllib.loads((out / "sweep.toml").read_text()))
         if old.to_toml() != text:
-            if old.with_lengths(sw.template.run).to_toml() != text:
+            why = _grows(old, sw)
+            if why:
                 raise InputError(
-                    f"invalid out = {str(out)!r}: it holds another sweep; allowed is the same sweep "
-                    f"(to resume it), the same with other run lengths ({', '.join(f'run.{k}' for k in RUN_LENGTHS)}: "
-                    "to extend it) or a new folder"
+                    f"invalid out = {str(out)!r}: it holds another sweep ({why}); allowed is the same sweep "
+                    f"(to resume it), the same with more values or other run lengths "
+                    f"({', '.join(f'run.{k}' for k in RUN_LENGTHS)}: to extend it) or a new folder"
                 )
             _extend(out, old, sw)
     elif out.exists() and any(out.iterdir()):

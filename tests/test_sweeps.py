@@ -99,7 +99,8 @@ def test_sweep_again_skips_finished_runs(local_sweep):
 
 def test_a_sweep_with_longer_runs_extends_them_bit_for_bit(tmp_path):
     """The same sweep with another run.strain (a run length) resumes each finished run from
-    its end: its tables are those of runs made that long at once. Other changes are refused."""
+    its end: its tables are those of runs made that long at once. With more values it makes
+    the new runs. Other changes are refused."""
     short, long = TEMPLATE, TEMPLATE.with_changes(run={"strain": 0.2})
     asm_rs.sweep(short, VARY, tmp_path / "s", processes=2)
     again = asm_rs.sweep(long, VARY, tmp_path / "s", processes=2).to_pylist()
@@ -118,9 +119,17 @@ def test_a_sweep_with_longer_runs_extends_them_bit_for_bit(tmp_path):
         st = json.loads((tmp_path / "s" / "runs" / f"p={r['p']!r}/seed={r['seed']}" / "status.json").read_text())
         assert r["state"] == "done" and r["recorded_stationary"] is st["recorded_stationarity"]["passed"]
         assert st["recorded_stationarity"]["tests"] >= 1 and (r["recorded_stationary"] or r["strain"] == pytest.approx(0.3))
-    with pytest.raises(asm_rs.InputError, match=r"another sweep; allowed is the same sweep \(to resume it\), the same "
-                                                r"with other run lengths \(run.strain, run.collisions, run.stationary: to extend it\)"):
+    # more values: the new runs are made, the finished ones skipped
+    grown = asm_rs.sweep(long.with_changes(run={"strain": 0.3, "stationary": True}), {**VARY, "seed": [1, 2, 3]},
+                         tmp_path / "s", processes=2).to_pylist()
+    assert [(r["seed"], r["skipped"]) for r in grown] == [(1, True), (2, True), (3, False)] * 2
+    assert all(r["state"] == "done" for r in grown)
+    with pytest.raises(asm_rs.InputError, match=r"another sweep \(its run p=30.0/seed=1 has another scene\); allowed is the "
+                                                r"same sweep \(to resume it\), the same with more values or other run "
+                                                r"lengths \(run.strain, run.collisions, run.stationary: to extend it\)"):
         asm_rs.sweep(long.with_changes(run={"chunk": 0.02}), VARY, tmp_path / "s")
+    with pytest.raises(asm_rs.InputError, match=r"another sweep \(its run p=30.0/seed=3 is not in the new one\)"):
+        asm_rs.sweep(long, VARY, tmp_path / "s")
     # on a ladder, an extended rung keeps the start it had from the rung below
     ladder = {"p": [30.0, 100.0]}
     asm_rs.sweep(asm_rs.Sweep.build(short, ladder, ladder="p"), out=tmp_path / "l", processes=2)
@@ -293,7 +302,7 @@ def test_sweep_file_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("name, n_runs", [("quick_2d", 6), ("seed_3d", 5), ("seed_3d_stationary", 15),
-                                          ("seed_3d_stationary_n500", 15), ("finite_size_3d", 6)])
+                                          ("seed_3d_stationary_n500", 30), ("finite_size_3d", 6)])
 def test_example_sweeps_load(name, n_runs):
     root = os.path.join(os.path.dirname(__file__), "..", "examples", "sweeps")
     sw = asm_rs.Sweep.load(os.path.join(root, f"{name}.toml"))
