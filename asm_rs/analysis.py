@@ -36,6 +36,7 @@ __all__ = [
     "spectrum", "density_of_states", "onset_frequency",
     "force_distribution", "small_force_exponent", "gap_distribution", "small_gap_exponent",
     "decorrelation", "decorrelation_strain", "stationarity", "STATIONARY_COLUMNS", "stationarity_test",
+    "drift_across_runs",
     "exponent_table", "to_markdown",
 ]  # fmt: skip
 
@@ -1108,6 +1109,61 @@ def stationarity_test(
     order = [*keys, "passed", "window", "n_samples", "decorrelation_strain", "decorrelated",
              *(f"{c}_{t}" for c in columns for t in ("difference", "trend", "decorrelation_strain"))]
     return pl.DataFrame(rows).select(order).with_columns(pl.col("n_samples").cast(pl.Int64)).to_arrow()
+
+
+def drift_across_runs(
+    timeseries: Data,
+    *,
+    runs: Names,
+    by: Names = "p",
+    columns: Sequence[str] = STATIONARY_COLUMNS,
+    strain: str = "strain",
+) -> pa.Table:
+    """Whether the runs of each group share a drift: a t-test across the runs of the second
+    half's mean minus the first's (halves of equal strain of each run's window).
+
+    A run whose window is short for its slowest fluctuation fails :func:`stationarity_test`
+    without a drift; over independent runs (seeds) those differences scatter about 0, while a
+    transient they share (a compaction after a step in pressure, ageing) moves them together.
+    The t-test uses only the scatter between the runs, so it holds however slow the runs'
+    own fluctuations are.
+
+    Returns
+    -------
+    pyarrow.Table
+        Per group: ``by...``, ``runs`` and, per column c, ``c_drift`` (the mean over the runs
+        of B − A), ``c_drift_t`` (its t statistic, ``runs`` − 1 degrees of freedom; null for
+        one run) and ``c_drift_p`` (two-sided p-value), and ``drift_p``: the smallest p-value
+        times the number of columns (Bonferroni), at most 1.
+    """
+    from scipy import stats
+
+    df = _frame(timeseries, "timeseries")
+    keys, units = _names(by), _names(runs)
+    _check(len(units) > 0, "runs", runs, "one or more column names (of the runs: seed, ...)")
+    _require(df, [*keys, *units, strain, *columns], "timeseries")
+    df = df.select(*keys, *units, strain, *columns).filter(_finite(strain, *columns))
+    half = (pl.col(strain) >= (pl.col(strain).min() + pl.col(strain).max()) / 2).over([*keys, *units])
+    d = df.with_columns(second=half).group_by([*keys, *units]).agg(
+        *[(pl.col(c).filter(pl.col("second")).mean() - pl.col(c).filter(~pl.col("second")).mean()).alias(c) for c in columns])
+    rows = []
+    for key, g in d.sort(keys).group_by(keys, maintain_order=True):
+        row: dict[str, object] = {**dict(zip(keys, key)), "runs": g.height}
+        ps = []
+        for c in columns:
+            x = g[c].drop_nulls().to_numpy()
+            row[f"{c}_drift"] = float(x.mean()) if x.size else None
+            t = pv = None
+            if x.size >= 2:
+                sd = float(x.std(ddof=1))
+                t = float(x.mean() / (sd / math.sqrt(x.size))) if sd > 0 else (0.0 if x.mean() == 0 else math.inf)
+                pv = float(2 * stats.t.sf(abs(t), x.size - 1))
+                ps.append(pv)
+            row[f"{c}_drift_t"], row[f"{c}_drift_p"] = t, pv
+        row["drift_p"] = min(1.0, len(columns) * min(ps)) if ps else None
+        rows.append(row)
+    return pl.DataFrame(rows, schema_overrides={**{f"{c}_{k}": pl.Float64 for c in columns for k in ("drift", "drift_t", "drift_p")},
+                                                "drift_p": pl.Float64}).to_arrow()
 
 
 # ------------------------------------------------------------------------------ reporting

@@ -220,7 +220,9 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
 def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) -> pl.DataFrame:
     """Per pressure: ``seeds`` (runs), and whether every run's recorded window passes the
     stationarity test (``analysis.stationarity_test`` at the scene's tolerance and factor;
-    null where a run has too few samples for it), with ``stationary_runs`` passing."""
+    null where a run has too few samples for it), with ``stationary_runs`` passing, and
+    ``drift_p``: whether the runs share a drift (``analysis.drift_across_runs``; small: they
+    do; null for one run)."""
     cols = ["strain", *an.STATIONARY_COLUMNS]
     ts = ts.filter(pl.all_horizontal([pl.col(c).is_finite() for c in cols]))
     runs = ts.select(run_keys).unique()
@@ -231,11 +233,17 @@ def _recorded_stationarity(ts: pl.DataFrame, run_keys: list[str], scene: Scene) 
                                                tolerance=scene.prepare.stationary_tolerance, factor=scene.prepare.stationary_factor))
         assert isinstance(t, pl.DataFrame)
         passed = runs.join(t.select(*run_keys, "passed"), on=run_keys, how="left")
-    return passed.group_by("p").agg(
+    per_p = passed.group_by("p").agg(
         seeds=pl.len().cast(pl.Int64),
         stationary=pl.when(pl.col("passed").is_null().any()).then(None).otherwise(pl.col("passed").all()),
         stationary_runs=pl.col("passed").sum().cast(pl.Int64),
     )
+    others = [k for k in run_keys if k != "p"]
+    if not others:
+        return per_p.with_columns(drift_p=pl.lit(None, pl.Float64))
+    drift = pl.from_arrow(an.drift_across_runs(ts, runs=others, by="p"))
+    assert isinstance(drift, pl.DataFrame)
+    return per_p.join(drift.select("p", "drift_p"), on="p", how="left")
 
 
 def _run_costs(out: Path) -> pl.DataFrame:

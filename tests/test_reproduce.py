@@ -63,7 +63,7 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     assert per_p["network_fraction"][0] < 0.9 and per_p["network_fraction"][-1] == 1.0
     # each pressure's row says how many runs it pools and whether their recorded windows pass
     # the stationarity test, the same test applied to the run's timeseries here
-    assert per_p["seeds"].to_list() == [1] * 5
+    assert per_p["seeds"].to_list() == [1] * 5 and per_p["drift_p"].to_list() == [None] * 5  # one seed: no drift test
     for row in per_p.iter_rows(named=True):
         t = an.stationarity_test(ts.filter(pl.col("p") == row["p"]))["passed"][0].as_py()
         assert row["stationary"] is t and row["stationary_runs"] == int(t)
@@ -204,6 +204,25 @@ def test_run_costs_per_pressure(tmp_path):
     c = _run_costs(tmp_path).sort("p").to_dicts()
     assert c[0] == {"p": 10.0, "core_hours": 1.5, "wall_hours_max": 2.0, "stationary_strain": pytest.approx(0.6), "stationary_strain_max": 0.7}
     assert c[1] == {"p": 100.0, "core_hours": 0.75, "wall_hours_max": 0.5, "stationary_strain": 0.2, "stationary_strain_max": 0.2}
+
+
+def test_recorded_stationarity_says_whether_the_seeds_share_a_drift():
+    """drift_p per pressure is analysis.drift_across_runs's over the seeds: at p = 10 every
+    seed's φ climbs by the same amount, at p = 100 the seeds scatter."""
+    from asm_rs.reproduce import _recorded_stationarity
+
+    rng = np.random.default_rng(3)
+    s = np.linspace(0.0, 1.0, 200)
+    parts = []
+    for p, climb in ((10.0, 1.0), (100.0, 0.0)):
+        for seed in range(1, 5):
+            parts.append(pl.DataFrame({"p": p, "seed": seed, "strain": s, "phi": 0.6 + 0.01 * (climb * s + 0.1 * rng.normal(size=s.size)),
+                                       **{c: 1.0 + 0.1 * rng.normal(size=s.size) for c in an.STATIONARY_COLUMNS if c != "phi"}}))
+    ts = pl.concat(parts)
+    t = _recorded_stationarity(ts, ["p", "seed"], asm_rs.Scene.from_dict(QUICK["template"])).sort("p")
+    direct = pl.from_arrow(an.drift_across_runs(ts, runs="seed")).sort("p")
+    assert t["seeds"].to_list() == [4, 4] and t["drift_p"].to_list() == direct["drift_p"].to_list()
+    assert t["drift_p"][0] < 1e-3 < 0.05 < t["drift_p"][1]
 
 
 def test_last_snapshots_pool_every_seed(tmp_path):

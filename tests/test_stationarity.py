@@ -228,3 +228,27 @@ def test_killed_while_recording_until_stationary_resumes_bit_for_bit(tmp_path):
     assert b["resumes"] and a["recorded_stationarity"] == b["recorded_stationarity"] and a["strain"] == b["strain"]
     for table in ("timeseries", "collisions"):
         assert pl.read_parquet(ref / table).equals(pl.read_parquet(out / table))
+
+
+def test_drift_across_runs_tells_a_shared_drift_from_slow_noise():
+    """Six runs of noise slower than their window (τ = 200 samples of 500) fail the
+    stationarity test most of the time, yet their halves' differences scatter about 0 and
+    the t-test across them holds (p-values about uniform); a drift they share, 3 noise
+    amplitudes between the halves (one run's halves differ by about 1 from the noise alone),
+    is found."""
+    rng = np.random.default_rng(7)
+
+    def runs(drift: float) -> pl.DataFrame:
+        return pl.concat([series(rng, tau=200.0, drift=drift).with_columns(seed=pl.lit(k), p=pl.lit(10.0)) for k in range(6)])
+
+    slow = [runs(0.0) for _ in range(40)]
+    failed = np.mean([not t["passed"] for df in slow[:5] for t in an.stationarity_test(df, by="seed").to_pylist()])
+    assert failed > 0.8
+    p = np.array([an.drift_across_runs(df, runs="seed").to_pylist()[0]["phi_drift_p"] for df in slow])
+    assert 0.02 <= np.mean(p < 0.05) <= 0.15 and 0.35 < np.median(p) < 0.65
+    shared = an.drift_across_runs(runs(6.0), runs="seed").to_pylist()[0]
+    assert shared["runs"] == 6 and shared["phi_drift"] > 0 and shared["drift_p"] < 0.01
+    one = an.drift_across_runs(slow[0].filter(pl.col("seed") == 0), runs="seed").to_pylist()[0]
+    assert one["runs"] == 1 and one["phi_drift_t"] is None and one["drift_p"] is None
+    with pytest.raises(InputError, match="invalid runs = None"):
+        an.drift_across_runs(slow[0], runs=None)
