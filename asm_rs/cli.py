@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ._asm_rs import __version__
-from .errors import AsmError
+from .errors import AsmError, InputError
 from .runner import info, run_scene
 
 
@@ -58,12 +58,17 @@ def _sweep(a: argparse.Namespace) -> int:
 
 def _reproduce(a: argparse.Namespace) -> int:
     from .analysis import to_markdown
-    from .reproduce import reproduce
+    from .reproduce import analyse, reproduce
 
-    if (a.sweep is None) != a.quick:
+    if a.no_run:
+        if not (Path(a.out) / "sweep.toml").is_file():
+            raise InputError(f"invalid --out = {a.out!r}: no sweep.toml there; allowed with --no-run is a sweep folder")
+        res = analyse(a.out, quick=a.quick)
+    elif (a.sweep is None) != a.quick:
         sys.stderr.write("asm-rs reproduce: give SWEEP.toml or --quick\n")
         return 2
-    res = reproduce(a.sweep, a.out, quick=a.quick, client=a.scheduler, processes=a.processes, progress=not a.quiet)
+    else:
+        res = reproduce(a.sweep, a.out, quick=a.quick, client=a.scheduler, processes=a.processes, progress=not a.quiet)
     if not a.quiet:
         if a.quick:
             from .reproduce import QUICK_CAVEAT
@@ -170,6 +175,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rp.add_argument("--out", required=True, help="sweep folder (new, or the same sweep's to resume)")
     rp.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (default: local processes)")
     rp.add_argument("--processes", type=int, help="local worker processes (default: one per core)")
+    rp.add_argument("--no-run", action="store_true",
+                    help="analyse the finished runs of the sweep in --out as they are, without running it (beside a running sweep)")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress, no table")
     rp.set_defaults(func=_reproduce)
     a = ap.parse_args(argv)

@@ -41,6 +41,8 @@ ask for resumes from its end, bit for bit with a run made that long at once.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import fcntl
 import itertools
 import json
 import math
@@ -50,7 +52,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -358,20 +360,40 @@ def sweep(
     out = Path(out)
     runs = sw.runs()
     text = sw.to_toml()
-    if (out / "sweep.toml").is_file():
-        old = Sweep.from_dict(tomllib.loads((out / "sweep.toml").read_text()))
-        if old.to_toml() != text:
-            why = _grows(old, sw)
-            if why:
-                raise InputError(
-                    f"invalid out = {str(out)!r}: it holds another sweep ({why}); allowed is the same sweep "
-                    f"(to resume it), the same with more values or other run lengths "
-                    f"({', '.join(f'run.{k}' for k in RUN_LENGTHS)}: to extend it) or a new folder"
-                )
-            _extend(out, old, sw)
-    elif out.exists() and any(out.iterdir()):
+    if not (out / "sweep.toml").is_file() and out.exists() and any(out.iterdir()):
         raise InputError(f"invalid out = {str(out)!r}: the folder exists and is not empty; allowed is a new or empty folder")
     out.mkdir(parents=True, exist_ok=True)
+    with _lock(out):
+        if (out / "sweep.toml").is_file():
+            old = Sweep.from_dict(tomllib.loads((out / "sweep.toml").read_text()))
+            if old.to_toml() != text:
+                why = _grows(old, sw)
+                if why:
+                    raise InputError(
+                        f"invalid out = {str(out)!r}: it holds another sweep ({why}); allowed is the same sweep "
+                        f"(to resume it), the same with more values or other run lengths "
+                        f"({', '.join(f'run.{k}' for k in RUN_LENGTHS)}: to extend it) or a new folder"
+                    )
+                _extend(out, old, sw)
+        return _sweep_locked(sw, out, runs, text, client, processes, progress)
+
+
+@contextlib.contextmanager
+def _lock(out: Path) -> Iterator[None]:
+    """One driver a sweep folder: a second one (a sweep started twice, or ``asm-rs reproduce``
+    beside a running sweep) would run the same runs twice, into the same tables. The lock
+    (``flock`` on ``DIR/.sweep.lock``) goes with its process, however that ends."""
+    with open(out / ".sweep.lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise InputError(f"invalid out = {str(out)!r}: another driver is running this sweep (it holds "
+                             f"{out / '.sweep.lock'}); allowed is one at a time: asm-rs info {out} shows where it stands, "
+                             "and asm-rs reproduce --no-run analyses its finished runs") from None
+        yield
+
+
+def _sweep_locked(sw: Sweep, out: Path, runs: list[Run], text: str, client: Any, processes: int | None, progress: bool) -> pa.Table:
     (out / "sweep.toml").write_text(text, encoding="utf-8")
 
     results: dict[str, dict[str, Any]] = {}

@@ -139,6 +139,18 @@ def test_seed_checks_agree_with_the_reproduction(quick, tmp_path):
     np.testing.assert_allclose(cs["phi_in_5/p"].to_numpy(), cs["phi"].to_numpy() * cs["p"].to_numpy() / 5, rtol=1e-12)
 
 
+def test_reproduce_no_run_analyses_the_sweep_as_it_is(quick, tmp_path):
+    out, _ = quick
+    before = (out / "analysis" / "exponents.csv").read_text()
+    (out / "analysis" / "exponents.csv").unlink()
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "reproduce", "--no-run", "--quick", "--out", str(out), "-q"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert (out / "analysis" / "exponents.csv").read_text() == before
+    r = subprocess.run([sys.executable, "-m", "asm_rs", "reproduce", "--no-run", "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "no sweep.toml there; allowed with --no-run is a sweep folder" in r.stderr
+
+
 def _example(name):
     spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "examples" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
@@ -226,8 +238,9 @@ def test_recorded_stationarity_says_whether_the_seeds_share_a_drift():
 
 
 def test_last_snapshots_pool_every_seed(tmp_path):
-    """θ and the gaps pool the last snapshots of each run at a pressure, every seed's."""
-    from asm_rs.reproduce import last_snapshots
+    """θ and the gaps pool the last snapshots of each run at a pressure, every finished
+    seed's."""
+    from asm_rs.reproduce import _finished, last_snapshots
 
     d = QUICK["template"]
     template = asm_rs.Scene.from_dict({**d, "system": {**d["system"], "n": 64},
@@ -241,6 +254,16 @@ def test_last_snapshots_pool_every_seed(tmp_path):
         assert strains == sorted(strains, reverse=True) and len(set(strains)) == 3
         assert all(s["particle"].to_list() == list(range(64)) and (c["strain"] == s["strain"][0]).all()
                    and (c["seed"] == s["seed"][0]).all() for s, c in run)
+    # a sweep analysed while it runs: the tables hold its finished runs only
+    status = tmp_path / "s" / "runs" / "seed=2" / "p=100.0" / "status.json"
+    status.write_text(json.dumps({**json.loads(status.read_text()), "state": "running"}))
+    assert [s["seed"][0] for s, _ in last_snapshots(tmp_path / "s", last=3)[100.0]] == [1, 1, 1]
+    coll = asm_rs.scan(tmp_path / "s", "collisions").collect()
+    assert _finished(tmp_path / "s", "collisions").collect().equals(coll.filter(pl.col("seed") == 1)) and coll["seed"].n_unique() == 2
+    status1 = tmp_path / "s" / "runs" / "seed=1" / "p=100.0" / "status.json"
+    status1.write_text(json.dumps({**json.loads(status1.read_text()), "state": "interrupted"}))
+    with pytest.raises(asm_rs.InputError, match="the sweep has no finished run yet"):
+        _finished(tmp_path / "s", "collisions")
 
 
 def test_equilibration_curves_of_a_stationary_sweep(tmp_path):

@@ -225,6 +225,9 @@ def test_killed_sweep_stops_its_workers_and_resumes(tmp_path, phase, stop):
         time.sleep(0.02)
     workers = _workers_of(driver.pid)
     assert len(workers) == 1
+    # one driver a sweep folder: a second one is refused while the first runs
+    with pytest.raises(asm_rs.InputError, match="another driver is running this sweep"):
+        asm_rs.sweep(asm_rs.Sweep.load(tmp_path / "sweep.toml"), out=tmp_path / "s")
     if stop == "GROUP":
         os.killpg(driver.pid, signal.SIGINT)
     else:
