@@ -303,8 +303,11 @@ class _Run:
         from .analysis import stationarity_test
 
         pr = self.scene.prepare
-        t = stationarity_test(pl.DataFrame({k: np.asarray(v) for k, v in self.series.items()}),
-                              tolerance=pr.stationary_tolerance, factor=pr.stationary_factor).to_pylist()[0]
+        try:
+            t = stationarity_test(pl.DataFrame({k: np.asarray(v) for k, v in self.series.items()}),
+                                  tolerance=pr.stationary_tolerance, factor=pr.stationary_factor).to_pylist()[0]
+        except InputError:  # too few finite samples yet (μ is NaN while p = 0): go on
+            return False
         self.tests.append({k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in t.items()})
         return bool(t["passed"])
 

@@ -206,6 +206,13 @@ def test_a_recorded_window_that_does_not_pass_ends_at_the_strain_and_says_so(tmp
     st = json.loads((out / "status.json").read_text())
     r = st["recorded_stationarity"]
     assert st["state"] == "done" and st["strain"] == pytest.approx(0.2) and not r["passed"] and r["tests"] >= 1
+    # a dilute packing has no pressure (μ is NaN in every sample): the test never has its
+    # samples, and the run ends at its strain instead of failing
+    dilute = S.Scene.from_dict({"system": {"dim": 2, "n": 32, "seed": 1}, "ensemble": {"kind": "volume", "phi": 0.02},
+                                "prepare": {"equilibration_strain": 0.0}, "run": {"strain": 0.05, "stationary": True},
+                                "observables": {"timeseries": {"interval": 0.001}}})
+    st = json.loads((asm_rs.run_scene(dilute, tmp_path / "dilute") / "status.json").read_text())
+    assert st["state"] == "done" and st["recorded_stationarity"] == {"passed": False, "window": None, "tests": 0, "last_test": {}}
     with pytest.raises(InputError, match="invalid scene.run.stationary = true without observables.timeseries"):
         S.Scene.from_dict({**recorded_scene().to_dict(), "observables": {"collisions": {}}})
 
