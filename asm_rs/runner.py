@@ -152,15 +152,19 @@ class _Progress:
         rate = (sim.n_events - self.ev0) / wall
         speed = (sim.strain - self.strain0) / wall
         eta = (self.total - sim.strain) / speed if speed > 0 else float("inf")
+        extra = ""
         if self.collisions is not None and self.run is not None:
             # a sample-size target: whichever end comes first
             n = self.run.n_collisions
-            if n / self.collisions > done:
+            if n >= self.collisions and self.run.scene.run.stationary:
+                # then on until the recorded window passes (its end is not known in advance)
+                extra = f" | recording until stationary: {len(self.run.tests)} tests"
+            elif n / self.collisions > done:
                 done = min(n / self.collisions, 1.0)
                 gained = n - self.c0
                 eta = wall * (self.collisions - n) / gained if gained > 0 else float("inf")
         z = 2 * len(sim.forces) / sim.n
-        progress_line(done, f"strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | p {sim.pressure:.4g} | z {z:.3f} | eta {mmss(eta)}", final)
+        progress_line(done, f"strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | p {sim.pressure:.4g} | z {z:.3f} | eta {mmss(eta)}{extra}", final)
 
 
 def _status(out: Path, **kw: Any) -> None:
