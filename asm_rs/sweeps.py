@@ -351,8 +351,9 @@ def sweep(
     ``template`` is a Scene, a scene TOML path or dict (with ``vary``), or a :class:`Sweep`.
     ``client`` is a ``distributed.Client`` or a scheduler address (``"tcp://host:8786"``);
     without it the runs go to ``processes`` local processes (default: one per core). A
-    sweep folder that exists must hold the same sweep: its finished runs are skipped, the
-    unfinished resumed, the failed retried. Returns one row per run: the partition columns,
+    sweep folder that exists must hold the same sweep, or one that extends it (see the
+    module docstring): its finished runs are skipped, the unfinished resumed, the failed
+    retried. One driver runs a folder at a time (``DIR/.sweep.lock``). Returns one row per run: the partition columns,
     ``state`` (done, failed), ``strain``, ``collisions`` (rows of its collisions table),
     ``error``, ``wall_s`` and ``skipped`` (already finished when its task started).
     """
@@ -508,8 +509,9 @@ def sweep_info(out: str | Path) -> pa.Table:
     stationary equilibration (``stationary``: passed, failed at its cap, or null while under
     way or for another equilibration; ``equilibration_strain``, the strain it took or has
     taken so far; ``tests``), ``recorded_stationary`` (whether the recorded window passes
-    the test, with ``run.stationary``: null without, or before its first test) and ``wall_hours`` and ``cpu_hours`` (summed over resumes; the
-    CPU time of a status written before it was recorded is its wall time)."""
+    the test, with ``run.stationary``: null without, or before its first test) and
+    ``wall_hours`` and ``cpu_hours`` (summed over resumes; the CPU time of a status written
+    before it was recorded is its wall time)."""
     out = Path(out)
     if not (out / "sweep.toml").is_file():
         raise InputError(f"invalid sweep folder = {str(out)!r}: no sweep.toml there; allowed is a folder made by a sweep")
