@@ -1200,12 +1200,19 @@ def exponent_table(fits: Mapping[str, pa.Table | FitVs]) -> pa.Table:
 
 
 def to_markdown(table: pa.Table, *, digits: int = 3) -> str:
-    """A small table as Markdown: floats to ``digits`` significant digits, nulls blank."""
+    """A small table as Markdown: floats to ``digits`` significant digits (whole numbers below
+    1e6 as such: a pressure of 1000 is "1000", not "1e+03"), nulls blank."""
+
+    def number(v: float) -> str:
+        text = f"{v:.{digits}g}"
+        if "e+" in text and abs(v) < 1e6:
+            text = f"{float(text):.0f}"
+        return text
 
     def cell(v: object) -> str:
         if v is None:
             return ""
-        return (f"{v:.{digits}g}" if isinstance(v, float) else str(v)).replace("|", r"\|")
+        return (number(v) if isinstance(v, float) else str(v)).replace("|", r"\|")
 
     lines = ["| " + " | ".join(table.column_names) + " |", "|" + "---|" * table.num_columns]
     lines += ["| " + " | ".join(cell(v) for v in row.values()) + " |" for row in table.to_pylist()]

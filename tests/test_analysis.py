@@ -521,6 +521,9 @@ def test_exponent_table_puts_each_prediction_beside_its_measurement():
     assert lines[0] == "| quantity | relation | predicted | measured | low | high | deviation |"
     assert lines[2].startswith("| delta_z ~ p | δz ~ p^b | -0.295 | ")
     assert len(lines) == 5
+    # pressures read as written: 1000 and 12300 (3 digits), not 1e+03; large or small values keep the exponent
+    md = A.to_markdown(pa.table({"p": [10.0, 1000.0, 12345.0, 2.5e7, 1.5e-5]}))
+    assert md.splitlines()[2:] == ["| 10 |", "| 1000 |", "| 12300 |", "| 2.5e+07 |", "| 1.5e-05 |"]
     with pytest.raises(InputError, match=r"invalid fits key = 'z ~ p': allowed is one of"):
         A.exponent_table({"z ~ p": fits["theta"]})
 
