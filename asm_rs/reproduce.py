@@ -97,7 +97,7 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     """The per-pressure means, the exponent table and the figures of the sweep in ``out``;
     ``quick`` marks the figures as the quick mode's (short runs, not for publication)."""
     out = Path(out)
-    coll = _finished(out, "collisions").collect()
+    coll = scan(out, "collisions", finished=True).collect()
     if "p" not in coll.columns:
         raise InputError(f"invalid out = {str(out)!r}: allowed is the folder of a sweep that varies p")
     run_keys = ["p", *[k for k in coll.columns if k in ("seed", "n", "dim")]]
@@ -113,7 +113,7 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     )
     # Fig. 3c: <f_coll> against <Ω_v><|v_coll|> (per row Ω_v·<|v|>, so that the mean is the product)
     coll = coll.with_columns(omega_v_times_v=pl.col("omega_v") * pl.col("v").mean().over(run_keys))
-    ts = _blocks(_finished(out, "timeseries").collect().sort([*run_keys, "strain"]), run_keys).with_columns(delta_z=no_network)
+    ts = _blocks(scan(out, "timeseries", finished=True).collect().sort([*run_keys, "strain"]), run_keys).with_columns(delta_z=no_network)
     # 2D − z with the rattlers kept (the dimension: a partition column, or the sweep's)
     dim = pl.col("dim") if "dim" in ts.columns else pl.lit(Sweep.load(out / "sweep.toml").template.system.dim)
     ts = ts.with_columns(delta_z_raw=2.0 * dim - pl.col("z"))
@@ -140,7 +140,7 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     vc_dir = out / "velocity_correlation"
     decor: pl.DataFrame | None = None
     if vc_dir.is_dir():
-        d0 = pl.from_arrow(an.decorrelation_strain(_finished(out, "velocity_correlation").collect(), by=run_keys))
+        d0 = pl.from_arrow(an.decorrelation_strain(scan(out, "velocity_correlation", finished=True).collect(), by=run_keys))
         assert isinstance(d0, pl.DataFrame)
         decor = d0
         d = d0.filter(pl.col("decorrelation_strain").is_finite() & (pl.col("decorrelation_strain") > 0))
@@ -148,7 +148,7 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
             other["decorrelation_strain ~ p"] = an.power_law_fit(d["p"].to_numpy(), d["decorrelation_strain"].to_numpy())
     # the strain between collisions inside Ω_c: the system's strain per collision times N/Ω_c
     if (out / "snapshots").is_dir():
-        n = _finished(out, "snapshots").group_by(run_keys).agg(n=pl.col("particle").max() + 1).collect()
+        n = scan(out, "snapshots", finished=True).group_by(run_keys).agg(n=pl.col("particle").max() + 1).collect()
         dg = (
             coll.group_by(run_keys)
             .agg(per=(pl.col("strain").max() - pl.col("strain").min()) / (pl.col("collision").max() - pl.col("collision").min()),
@@ -189,13 +189,13 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
         if h_parts:
             other["theta"] = an.small_force_exponent(forces[p])
             other["gap"] = an.small_gap_exponent(np.concatenate(h_parts), h_max=0.01)
-    openings = _finished(out, "openings").collect() if (out / "openings").is_dir() else None
+    openings = scan(out, "openings", finished=True).collect() if (out / "openings").is_dir() else None
     st = pl.from_arrow(an.stationarity(coll, openings, by=run_keys))
     assert isinstance(st, pl.DataFrame)
     col = "opened_per_collision" if openings is not None else "opened_at_collision"
     extra.append(st.group_by("p").agg(pl.col(col).mean().alias("opened_per_collision")))
     if (out / "response_forces").is_dir():
-        m = pl.from_arrow(an.correlation_volume_minima(_finished(out, "response_forces"), _finished(out, "response_velocities"), coll, by=run_keys))
+        m = pl.from_arrow(an.correlation_volume_minima(scan(out, "response_forces", finished=True), scan(out, "response_velocities", finished=True), coll, by=run_keys))
         assert isinstance(m, pl.DataFrame)
         extra.append(m.group_by("p").agg(pl.col("f_min_inside", "h_min_inside").mean(), pl.len().alias("n_response_fields")))
     extra.append(_recorded_stationarity(ts, run_keys, Sweep.load(out / "sweep.toml").template))
@@ -285,28 +285,15 @@ def network(s: pl.DataFrame, c: pl.DataFrame) -> tuple[np.ndarray, np.ndarray, n
     return None if keep.sum() < 10 else (pos, pairs, rat, keep)
 
 
-def _finished(out: str | Path, table: str) -> pl.LazyFrame:
-    """A table of the sweep in ``out`` (:func:`asm_rs.sweeps.scan`) with the rows of its
-    finished runs only: a sweep analysed while it runs leaves out its runs in progress."""
-    runs = pl.from_arrow(sweep_info(out))
-    assert isinstance(runs, pl.DataFrame)
-    keys = [k for k, _ in Sweep.load(Path(out) / "sweep.toml").vary]
-    done = runs.filter(pl.col("state") == "done").select(keys)
-    if done.is_empty():
-        raise InputError(f"invalid out = {str(out)!r}: the sweep has no finished run yet; allowed is a sweep with one")
-    lazy: pl.LazyFrame = scan(out, table)
-    return lazy.join(done.lazy(), on=keys, how="semi")
-
-
 def last_snapshots(out: str | Path, last: int = N_SNAPSHOTS) -> dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]]:
     """The ``last`` snapshots (particles sorted by index, contacts) of each run at each
     pressure of the sweep in ``out`` (its seeds), run after run, each run's newest first."""
     out = Path(out)
     if not (out / "snapshots").is_dir():
         return {}
-    s = _finished(out, "snapshots").collect()
+    s = scan(out, "snapshots", finished=True).collect()
     run_keys = ["p", *[k for k in s.columns if k in ("seed", "n", "dim")]]
-    c = _finished(out, "snapshot_contacts").collect()
+    c = scan(out, "snapshot_contacts", finished=True).collect()
     res: dict[float, list[tuple[pl.DataFrame, pl.DataFrame]]] = {}
     for key, sp in s.sort(run_keys).group_by(run_keys, maintain_order=True):
         cp = c.filter(*[pl.col(k) == v for k, v in zip(run_keys, key)])
@@ -420,9 +407,9 @@ def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Tabl
     eq = _equilibrations(out)
     if eq:
         figures.equilibration(eq, fdir / "equilibration.png", caption=f"stationary equilibrations, dashed: where the test passed; {caption}")
-    if (out / "response_forces").is_dir() and "z" not in _finished(out, "response_velocities").collect_schema().names():
-        rf = _finished(out, "response_forces").collect()
-        rv = _finished(out, "response_velocities").collect()
+    if (out / "response_forces").is_dir() and "z" not in scan(out, "response_velocities", finished=True).collect_schema().names():
+        rf = scan(out, "response_forces", finished=True).collect()
+        rv = scan(out, "response_velocities", finished=True).collect()
         p_mid = sorted(rf["p"].unique().to_list())[len(rf["p"].unique()) // 2]
         figures.collision_snapshot(rf.filter(pl.col("p") == p_mid), rv.filter(pl.col("p") == p_mid), fdir / "fig1.png",
                                    caption=f"p = {p_mid:g}; {caption}")

@@ -540,9 +540,10 @@ def sweep_info(out: str | Path) -> pa.Table:
     return pa.Table.from_pylist(rows)
 
 
-def scan(out: str | Path, table: str) -> Any:
+def scan(out: str | Path, table: str, *, finished: bool = False) -> Any:
     """One table of every run of the sweep in ``out``, as a lazy ``polars.LazyFrame`` with
-    the partitions as columns."""
+    the partitions as columns; with ``finished``, of its finished runs only (a sweep read
+    while it runs: its runs in progress left out)."""
     import polars as pl
 
     from .runner import TABLES
@@ -552,7 +553,16 @@ def scan(out: str | Path, table: str) -> Any:
     path = Path(out) / table
     if not path.is_dir():
         raise InputError(f"invalid table = {table!r}: the sweep in {str(out)!r} did not record it")
-    return pl.scan_parquet(path, hive_partitioning=True)
+    lazy = pl.scan_parquet(path, hive_partitioning=True)
+    if not finished:
+        return lazy
+    keys = [k for k, _ in Sweep.load(Path(out) / "sweep.toml").vary]
+    runs = pl.from_arrow(sweep_info(out))
+    assert isinstance(runs, pl.DataFrame)
+    done = runs.filter(pl.col("state") == "done").select(keys)
+    if done.is_empty():
+        raise InputError(f"invalid out = {str(out)!r}: the sweep has no finished run yet; allowed with finished=True is a sweep with one")
+    return lazy.join(done.lazy(), on=keys, how="semi")
 
 
 # ---------------------------------------------------------------------- execution backends

@@ -106,7 +106,7 @@ def correlation_strains(out: Path) -> pa.Table:
     """Per pressure, over each run's recorded window: the integrated autocorrelation strain of
     each quantity of the stationarity test (mean over the runs, and in units of 5/p, the
     test's first window), the window, and how many runs' windows pass the test."""
-    ts = asm_rs.scan(out, "timeseries").collect()
+    ts = asm_rs.scan(out, "timeseries", finished=True).collect()
     runs = ["p", *[k for k in ("seed", "n", "dim") if k in ts.columns]]
     t = pl.from_arrow(an.stationarity_test(ts, by=runs))
     assert isinstance(t, pl.DataFrame)
@@ -124,10 +124,10 @@ def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
     """First and last fifth of each run (averaged over the runs at a pressure: its seeds),
     and the main fits over the later parts of the runs."""
     net = pl.when(pl.col("z_rattler_free") > 0).then(pl.col("delta_z"))  # null: no network
-    ts = asm_rs.scan(out, "timeseries").collect()
+    ts = asm_rs.scan(out, "timeseries", finished=True).collect()
     runs = ["p", *[k for k in ("seed", "n", "dim") if k in ts.columns]]
     ts = ts.sort(*runs, "strain").with_columns(delta_z=net, delta_z_raw=2.0 * dim - pl.col("z"))
-    coll = asm_rs.scan(out, "collisions").collect().sort(*runs, "strain").with_columns(delta_z=net)
+    coll = asm_rs.scan(out, "collisions", finished=True).collect().sort(*runs, "strain").with_columns(delta_z=net)
     rows: dict[str, list[object]] = {"p": [], "runs": [], "strain": []}
     for (p,), t in ts.group_by(["p"], maintain_order=True):
         c = coll.filter(pl.col("p") == p)

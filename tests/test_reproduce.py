@@ -240,7 +240,7 @@ def test_recorded_stationarity_says_whether_the_seeds_share_a_drift():
 def test_last_snapshots_pool_every_seed(tmp_path):
     """θ and the gaps pool the last snapshots of each run at a pressure, every finished
     seed's."""
-    from asm_rs.reproduce import _finished, last_snapshots
+    from asm_rs.reproduce import last_snapshots
 
     d = QUICK["template"]
     template = asm_rs.Scene.from_dict({**d, "system": {**d["system"], "n": 64},
@@ -259,11 +259,12 @@ def test_last_snapshots_pool_every_seed(tmp_path):
     status.write_text(json.dumps({**json.loads(status.read_text()), "state": "running"}))
     assert [s["seed"][0] for s, _ in last_snapshots(tmp_path / "s", last=3)[100.0]] == [1, 1, 1]
     coll = asm_rs.scan(tmp_path / "s", "collisions").collect()
-    assert _finished(tmp_path / "s", "collisions").collect().equals(coll.filter(pl.col("seed") == 1)) and coll["seed"].n_unique() == 2
+    finished = asm_rs.scan(tmp_path / "s", "collisions", finished=True).collect()
+    assert finished.equals(coll.filter(pl.col("seed") == 1)) and coll["seed"].n_unique() == 2
     status1 = tmp_path / "s" / "runs" / "seed=1" / "p=100.0" / "status.json"
     status1.write_text(json.dumps({**json.loads(status1.read_text()), "state": "interrupted"}))
     with pytest.raises(asm_rs.InputError, match="the sweep has no finished run yet"):
-        _finished(tmp_path / "s", "collisions")
+        asm_rs.scan(tmp_path / "s", "collisions", finished=True)
 
 
 def test_equilibration_curves_of_a_stationary_sweep(tmp_path):
