@@ -556,7 +556,7 @@ def scan(out: str | Path, table: str, *, finished: bool = False) -> Any:
     lazy = pl.scan_parquet(path, hive_partitioning=True)
     if not finished:
         return lazy
-    keys = [k for k, _ in Sweep.load(Path(out) / "sweep.toml").vary]
+    keys = [k for k, _ in Sweep.load(Path(out) / "sweep.toml").runs()[0].partition]  # "strain" for "run.strain"
     runs = pl.from_arrow(sweep_info(out))
     assert isinstance(runs, pl.DataFrame)
     done = runs.filter(pl.col("state") == "done").select(keys)
