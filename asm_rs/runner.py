@@ -167,6 +167,12 @@ class _Progress:
         progress_line(done, f"strain {sim.strain:.4f}/{self.total:g} | {rate:7.0f} events/s | p {sim.pressure:.4g} | z {z:.3f} | eta {mmss(eta)}{extra}", final)
 
 
+def _strict_json(test: dict[str, Any]) -> dict[str, Any]:
+    """A stationarity test's row for status.json, which is strict JSON: a z-score over a zero
+    error (inf) is written as null."""
+    return {k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in test.items()}
+
+
 def _status(out: Path, **kw: Any) -> None:
     """Writes status.json; where the run was resumed from is kept: the strains (``resumes``)
     and, for an equilibration by collisions, its counts (``equilibration_resumes``); so is the
@@ -312,7 +318,7 @@ class _Run:
                                   tolerance=pr.stationary_tolerance, factor=pr.stationary_factor).to_pylist()[0]
         except InputError:  # too few finite samples yet (μ is NaN while p = 0): go on
             return False
-        self.tests.append({k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in t.items()})
+        self.tests.append(_strict_json(t))
         return bool(t["passed"])
 
     def read_series(self) -> None:
@@ -594,8 +600,7 @@ def _equilibrate_stationary(sim: Simulation, scene: Scene, out: Path, status: An
     saves, reported = 0, 0.0
 
     def last_test() -> dict[str, Any]:
-        # status.json is strict JSON: a z-score over a zero error (inf) is written as null
-        return {k: v if not isinstance(v, float) or math.isfinite(v) else None for k, v in (tests[-1] if tests else {}).items()}
+        return _strict_json(tests[-1] if tests else {})
 
     def report() -> None:
         nonlocal reported

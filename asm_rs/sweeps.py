@@ -300,8 +300,7 @@ def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
     _interrupted.clear()
     _running.set()
     try:
-        prepared = (out / "checkpoint.npz").is_file() or (out / "equilibration.npz").is_file()
-        if prepared or ((out / "preparation.npz").is_file() and status.get("state") != "failed"):
+        if _started(out) or ((out / "preparation.npz").is_file() and status.get("state") != "failed"):
             run_scene(None, out, resume=True)
         else:
             # nothing to resume (a new run, or one that failed while preparing): from scratch
@@ -318,6 +317,11 @@ def _run_one(run_dir: str, scene_toml: str, partition: str) -> dict[str, Any]:
         if _driver is not None and os.getppid() != _driver:
             os._exit(0)
     return {**_read_json(out / "status.json"), "skipped": False, "wall_s": time.perf_counter() - t0, "rows": _rows(out)}
+
+
+def _started(run: Path) -> bool:
+    """Whether a run folder has a state to resume from (past its preparation)."""
+    return (run / "checkpoint.npz").is_file() or (run / "equilibration.npz").is_file()
 
 
 def _rows(out: Path) -> dict[str, int]:
@@ -442,7 +446,7 @@ def _drive_loop(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[
     while pending or flying:
         for path, r in list(pending.items()):
             # a run that has its start (a resume, or an extension) waits for nothing
-            waits = r.after and not any((out / "runs" / path / f).is_file() for f in ("checkpoint.npz", "equilibration.npz"))
+            waits = r.after and not _started(out / "runs" / path)
             before = results.get(r.after or "", {}).get("state") if waits else "done"
             if before == "done" and len(flying) < backend.slots:
                 flying[backend.submit(_run_one, str(out / "runs" / path), r.scene.to_toml(), path)] = r
