@@ -34,7 +34,7 @@ __all__ = [
     "log_binned", "power_law_fit", "strain_blocks", "fit_vs",
     "rattlers", "delta_z", "pair_gaps", "correlation_volume_minima", "constraint_matrix",
     "spectrum", "density_of_states", "onset_frequency",
-    "force_distribution", "small_force_exponent", "gap_distribution", "small_gap_exponent",
+    "force_distribution", "small_force_exponent", "gap_distribution", "small_gap_exponent", "tail_index",
     "decorrelation", "decorrelation_strain", "stationarity", "STATIONARY_COLUMNS", "stationarity_test",
     "drift_across_runs",
     "exponent_table", "to_markdown",
@@ -69,6 +69,9 @@ SEED_PREDICTIONS: Mapping[str, Prediction] = MappingProxyType(
         "delta_z_raw ~ p": Prediction("2D − z ~ p^b (rattlers kept)", -_DZ, "δz's, as a check of the rattler definition"),
         "omega_c ~ delta_z": Prediction("Ω_c ~ δz^b", -1.0, "Ω_c ~ 1/δz (Fig. 3a)"),
         "omega_v ~ delta_z": Prediction("Ω_v ~ δz^b", -1.0, "Ω_v ~ 1/δz (Fig. 3b)"),
+        # the typical collision's volumes, exp⟨ln Ω⟩: near jamming Ω_c's mean is carried by a tail
+        "omega_c_typical ~ delta_z": Prediction("exp⟨ln Ω_c⟩ ~ δz^b", -1.0, "Ω_c ~ 1/δz, of the typical collision"),
+        "omega_v_typical ~ delta_z": Prediction("exp⟨ln Ω_v⟩ ~ δz^b", -1.0, "Ω_v ~ 1/δz, of the typical collision"),
         "omega_c ~ p": Prediction("Ω_c ~ p^b", _DZ, "(1+θ)/(4+2θ) ≈ 0.30"),
         "omega_v ~ p": Prediction("Ω_v ~ p^b", _DZ, "(1+θ)/(4+2θ) ≈ 0.30"),
         "f_coll ~ p": Prediction("f_coll ~ p^b", (3 + 2 * THETA) / (4 + 2 * THETA), "(3+2θ)/(4+2θ) ≈ 0.80"),
@@ -417,6 +420,7 @@ def fit_vs(
     by: Names = "p",
     blocks: Names = None,
     clusters: Names = None,
+    average: Literal["arithmetic", "geometric"] = "arithmetic",
     n_boot: int = 1000,
     confidence: float = 0.95,
     seed: Seed = 0,
@@ -441,6 +445,9 @@ def fit_vs(
         resamples the clusters of each group, then the units of each drawn cluster. Blocks
         of one run share its fluctuations slower than a block; the clusters carry that
         scatter into the intervals, which a flat bootstrap over the blocks misses
+    average : y's average per group: ``"arithmetic"`` (the mean), or ``"geometric"``,
+        exp⟨ln y⟩ (y > 0): the typical value, for a y whose mean is carried by a heavy tail
+        (Ω_c near jamming, :func:`tail_index`)
     n_boot, confidence, seed : as in :func:`power_law_fit`
 
     Returns
@@ -451,6 +458,7 @@ def fit_vs(
         table of :func:`power_law_fit`, with ``n_points`` groups and ``n_groups`` units.
     """
     _boot_options(n_boot, confidence)
+    _check(average in ("arithmetic", "geometric"), "average", average, "'arithmetic' or 'geometric'")
     df = _frame(data)
     keys, units, nest = _names(by), _names(blocks), _names(clusters)
     _check(len(keys) > 0, "by", by, "one or more column names")
@@ -458,6 +466,10 @@ def fit_vs(
     _require(df, [*keys, *units])
     xe, ye = _expr(x, df, "x").cast(pl.Float64), _expr(y, df, "y").cast(pl.Float64)
     df = df.select(*keys, *units, xe.alias("_x"), ye.alias("_y")).filter(_finite("_x", "_y"))
+    geometric = average == "geometric"
+    if geometric:
+        _check(bool((df["_y"] > 0).all()), "y", y, "a column > 0 in every finite row for average = 'geometric'")
+        df = df.with_columns(pl.col("_y").log())
     if not units:
         df, units = df.with_row_index("_unit"), ["_unit"]
     per_unit = df.group_by([*keys, *units]).agg(
@@ -476,7 +488,10 @@ def fit_vs(
         else:
             boot = _resample_sums(stats, n_boot, rng)
         sums = np.vstack([stats.sum(axis=0), boot])
-        means.append(sums[:, :2] / sums[:, 2:])
+        m = sums[:, :2] / sums[:, 2:]
+        if geometric:
+            m[:, 1] = np.exp(m[:, 1])
+        means.append(m)
     mean = np.stack(means, axis=1)  # (1 + n_boot, G, 2)
     for j, column in enumerate((x, y)):
         _check(bool(np.all(mean[0, :, j] > 0)), "xy"[j], column, "a column with positive means in every group")
@@ -845,6 +860,41 @@ def small_gap_exponent(
     _check(h.size >= 2, "h_max", h_max, "a window (h_min, h_max] holding >= 2 gaps")
     alpha, lo, hi = _cumulative_exponent(h, h_max, n_boot, confidence, seed)
     return _exponent_row(1 - alpha, 1 - hi, 1 - lo, h.size, "h_max", h_max)
+
+
+def tail_index(
+    values: npt.ArrayLike,
+    *,
+    top_fraction: float = 0.01,
+    n_boot: int = 1000,
+    confidence: float = 0.95,
+    seed: Seed = 0,
+) -> pa.Table:
+    """α of a heavy upper tail, P(X > x) ~ x^−α, by the Hill estimator.
+
+    The window is the ``top_fraction`` largest positive values, above x_min, the next value;
+    on it P(X > x)/P(X > x_min) = (x/x_min)^−α is fitted by maximum likelihood, α = n / Σ
+    log(x/x_min). The mean of X exists for α > 1 and its variance for α > 2: below 2 a
+    sample's mean is carried by its few largest values and converges slowly (Ω_c near
+    jamming: use ``fit_vs(..., average="geometric")`` for the typical value).
+
+    Returns
+    -------
+    pyarrow.Table
+        One row: ``exponent`` α, ``exponent_low``, ``exponent_high`` (bootstrap over the
+        window, which treats its values as independent), ``n_points`` (in the window) and
+        ``x_min``.
+    """
+    _boot_options(n_boot, confidence)
+    _check(0 < top_fraction < 1, "top_fraction", top_fraction, "a number in (0, 1)")
+    x = _values(values, "values")
+    x = np.sort(x[np.isfinite(x) & (x > 0)])[::-1]
+    m = math.ceil(top_fraction * x.size)
+    allowed = f"a fraction of the {x.size} positive values that holds >= 2 of them and not all"
+    _check(2 <= m < x.size, "top_fraction", top_fraction, allowed)
+    # the upper tail of x is the lower one of 1/x: C(1/x)/C(1/x_min) = (x_min/x)^α
+    alpha, lo, hi = _cumulative_exponent(1.0 / x[:m], 1.0 / float(x[m]), n_boot, confidence, seed)
+    return _exponent_row(alpha, lo, hi, m, "x_min", float(x[m]))
 
 
 # ---------------------------------------------------------------------------- correlations

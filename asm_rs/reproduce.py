@@ -20,10 +20,11 @@ analysed while it runs (``asm-rs reproduce --no-run --out DIR``) gives its finis
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import polars as pl
@@ -118,14 +119,16 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     dim = pl.col("dim") if "dim" in ts.columns else pl.lit(Sweep.load(out / "sweep.toml").template.system.dim)
     ts = ts.with_columns(delta_z_raw=2.0 * dim - pl.col("z"))
 
-    def fit(data: pl.DataFrame, x: str, y: str) -> an.FitVs:
-        return an.fit_vs(data, x, y, by="p", blocks=units, clusters=runs or None)
+    def fit(data: pl.DataFrame, x: str, y: str, average: Literal["arithmetic", "geometric"] = "arithmetic") -> an.FitVs:
+        return an.fit_vs(data, x, y, by="p", blocks=units, clusters=runs or None, average=average)
 
     fits: dict[str, an.FitVs] = {
         "delta_z ~ p": fit(ts, "pressure", "delta_z"),
         "delta_z_raw ~ p": fit(ts, "pressure", "delta_z_raw"),
         "omega_c ~ delta_z": fit(coll, "delta_z", "omega_c"),
         "omega_v ~ delta_z": fit(coll, "delta_z", "omega_v"),
+        "omega_c_typical ~ delta_z": fit(coll, "delta_z", "omega_c", "geometric"),
+        "omega_v_typical ~ delta_z": fit(coll, "delta_z", "omega_v", "geometric"),
         "omega_c ~ p": fit(coll, "pressure", "omega_c"),
         "omega_v ~ p": fit(coll, "pressure", "omega_v"),
         "f_coll ~ p": fit(coll, "pressure", "f_coll"),
@@ -214,7 +217,8 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     for name, t in (("per_pressure", per_p), ("exponents", table)):
         _write_csv(t, adir / f"{name}.csv")
         (adir / f"{name}.md").write_text(an.to_markdown(t) + "\n", encoding="utf-8")
-    _figures(out, fdir, fits, per_p, forces, spectra, caption(out, quick))
+    omega_c = {float(p): g["omega_c"].drop_nulls().to_numpy() for (p,), g in coll.group_by("p")}
+    _figures(out, fdir, fits, per_p, forces, spectra, omega_c, caption(out, quick))
     return {"per_pressure": per_p, "exponents": table, "fits": pa.concat_tables([f.fit.append_column("quantity", pa.array([k])) for k, f in fits.items()])}
 
 
@@ -317,6 +321,13 @@ def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataF
         m = pl.from_arrow(fits[key].means)
         assert isinstance(m, pl.DataFrame)
         out = out.join(m.select("p", pl.col("y_mean").alias(name), pl.col("y_sem").alias(f"{name}_sem")), on="p")
+    for name, key in (("omega_c_typical", "omega_c_typical ~ delta_z"), ("omega_v_typical", "omega_v_typical ~ delta_z")):
+        m = pl.from_arrow(fits[key].means)
+        assert isinstance(m, pl.DataFrame)
+        out = out.join(m.select("p", pl.col("y_mean").alias(name), pl.col("y_sem").alias(f"{name}_sem")), on="p")
+    # how heavy Ω_c's tail is: its mean converges slowly below 2 (tail_index's docstring)
+    tails = {p: _tail_index(g["omega_c"].to_numpy()) for (p,), g in coll.group_by("p")}
+    out = out.join(pl.DataFrame({"p": list(tails), "omega_c_tail_index": list(tails.values())}, schema_overrides={"omega_c_tail_index": pl.Float64}), on="p", how="left")
     for name, key, col in (("v_coll", "v_coll ~ rms_vna", "y"), ("f_open", "f_open ~ f_coll", "y"), ("f_coll_over_p", "f_coll/p ~ omega_c", "y")):
         m = pl.from_arrow(fits[key].means)
         assert isinstance(m, pl.DataFrame)
@@ -342,6 +353,12 @@ def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataF
     return out.sort("p").to_arrow()
 
 
+def _tail_index(values: np.ndarray, top_fraction: float = 0.01) -> float | None:
+    """The Hill index of the largest 1 % of the finite positive values (None below 200 values)."""
+    values = values[np.isfinite(values) & (values > 0)]
+    return float(an.tail_index(values, top_fraction=top_fraction, n_boot=2)["exponent"][0].as_py()) if values.size >= 200 else None
+
+
 def _omega_star(lam: np.ndarray) -> float | None:
     try:
         return an.onset_frequency(lam, plateau=(0.5, 1.5))
@@ -361,14 +378,19 @@ QUICK_CAVEAT = "quick mode: N = 128 and short runs, far from stationary; a test 
 
 def caption(out: Path, quick: bool) -> str:
     """What the figures of the sweep in ``out`` show: dimension, N, seeds, and quick mode."""
-    scenes = [Scene.load(p) for p in sorted(Path(out).glob("runs/**/scene.toml"))]
+    def done(run: Path) -> bool:
+        status = run / "status.json"
+        return status.is_file() and json.loads(status.read_text(encoding="utf-8")).get("state") == "done"
+
+    scenes = [Scene.load(p) for p in sorted(Path(out).glob("runs/**/scene.toml")) if done(p.parent)]  # the runs analysed
     join = lambda v: ", ".join(str(x) for x in sorted(v))  # noqa: E731
     text = (f"{join({s.system.dim for s in scenes})}D, N = {join({s.system.n for s in scenes})}, "
             f"seeds {join({s.system.seed for s in scenes})}, {len(scenes)} runs")
     return f"{text}; {QUICK_CAVEAT}" if quick else text
 
 
-def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Table, forces: Mapping[float, np.ndarray], spectra: Mapping[float, np.ndarray], caption: str) -> None:
+def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Table, forces: Mapping[float, np.ndarray],
+             spectra: Mapping[float, np.ndarray], omega_c: Mapping[float, np.ndarray], caption: str) -> None:
     from . import figures
 
     # each fit's line, under the names of its key "y ~ x"
@@ -398,6 +420,16 @@ def _figures(out: Path, fdir: Path, fits: Mapping[str, an.FitVs], per_p: pa.Tabl
             h = an.force_distribution(fp, 1.0, bins=40)
             curves[f"p = {p:g}"] = (h["center"].to_numpy(), h["density"].to_numpy())
         figures.curves(curves, fdir / "force_distribution.png", xlabel="f / p", ylabel="P(f / p)", title="force distribution (rattler-free networks of the last snapshots)", caption=caption)
+    curves = {}
+    for p, v in sorted(omega_c.items()):
+        v = np.sort(v[np.isfinite(v) & (v > 0)])
+        if v.size >= 2:
+            # P(Ω_c > x) against x over the typical value, at up to 300 ranks spaced in log
+            rank = np.unique(np.geomspace(1, v.size, 300).astype(int))
+            curves[f"p = {p:g}"] = (v[v.size - rank] / math.exp(np.log(v).mean()), rank / v.size)
+    if curves:
+        figures.curves(curves, fdir / "omega_c_distribution.png", xlabel="Ω_c / exp⟨ln Ω_c⟩", ylabel="P(Ω_c > x)",
+                       title="the tail of Ω_c (every collision with a response)", caption=caption)
     if spectra:
         curves = {}
         for p, lam in spectra.items():

@@ -9,7 +9,9 @@ Each argument is the folder of a reproduced sweep (``asm-rs reproduce``; its
 
 - the runs (``seeds``) and whether every recorded window passes the stationarity test
   (``stationary``, as ``reproduce`` marks it; both empty for a table without them);
-- δz, Ω_c, Ω_v and f_coll, each with its standard error over strain blocks and seeds;
+- δz, Ω_c, the typical Ω_c (exp⟨ln Ω_c⟩), Ω_v and f_coll, each with its standard error
+  over strain blocks and seeds, and the Hill index of Ω_c's tail (below 2 its mean rests
+  on its largest few values);
 - θ of P(f/p) over the last snapshots of each run (its seeds), rattler-free contacts, as
   ``reproduce`` fits it at its top pressure;
 - Ω_c/N, and for each quantity its distance from the largest N's value in combined
@@ -33,7 +35,7 @@ from asm_rs import analysis as an
 from asm_rs.reproduce import analyse, last_snapshots, network
 from asm_rs.sweeps import Sweep
 
-QUANTITIES = ("delta_z", "omega_c", "omega_v", "f_coll")
+QUANTITIES = ("delta_z", "omega_c", "omega_c_typical", "omega_v", "f_coll")
 #: Ω_c short of the largest N's by more than this many combined standard errors: finite size
 CUT_OFF = 3.0
 
@@ -65,10 +67,12 @@ def one_n(source: str) -> pl.DataFrame:
         per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
         n_particles = Sweep.load(out / "sweep.toml").template.system.n
         theta = theta_per_pressure(out)
-    for col, dtype in (("seeds", pl.Int64), ("stationary", pl.Boolean)):
-        if col not in per_p.columns:  # a table from before the stationarity test: unknown
+    newer = [("seeds", pl.Int64), ("stationary", pl.Boolean), ("omega_c_tail_index", pl.Float64),
+             ("omega_c_typical", pl.Float64), ("omega_c_typical_sem", pl.Float64)]
+    for col, dtype in newer:
+        if col not in per_p.columns:  # a table from before these columns: unknown
             per_p = per_p.with_columns(pl.lit(None, dtype=dtype).alias(col))
-    rows = per_p.select("p", *(c for q in QUANTITIES for c in (q, f"{q}_sem")), "seeds", "stationary").with_columns(pl.lit(n_particles).alias("n"), pl.col("p").cast(pl.Float64))
+    rows = per_p.select("p", *(c for q in QUANTITIES for c in (q, f"{q}_sem")), "omega_c_tail_index", "seeds", "stationary").with_columns(pl.lit(n_particles).alias("n"), pl.col("p").cast(pl.Float64))
     if theta is not None and theta.height:
         rows = rows.join(theta, on="p", how="left")
     else:
@@ -90,7 +94,7 @@ def finite_size(sources: list[str]) -> pl.DataFrame:
     t = t.with_columns(regime=pl.when(largest).then(pl.lit("largest N"))
                        .when(pl.col("omega_c_vs_largest") < -CUT_OFF).then(pl.lit("finite size"))
                        .otherwise(pl.lit("bulk")))
-    first = ["n", "p", "seeds", "stationary", "regime", "omega_c_over_n"]
+    first = ["n", "p", "seeds", "stationary", "regime", "omega_c_over_n", "omega_c_tail_index"]
     rest = [c for q in QUANTITIES for c in (q, f"{q}_sem", f"{q}_vs_largest")] + ["theta", "theta_low", "theta_high"]
     return t.select(first + rest)
 
@@ -101,15 +105,17 @@ def to_markdown(t: pl.DataFrame) -> str:
             return "–"
         return f"{v:.4g} ± {e:.2g}" if e is not None and math.isfinite(e) else f"{v:.4g}"
 
-    head = ["N", "p", "seeds", "stationary", "regime", "Ω_c/N", "δz", "Ω_c", "Ω_v", "f_coll", "θ [95 %]", "vs largest N [SE]: δz, Ω_c, Ω_v, f_coll"]
+    head = ["N", "p", "seeds", "stationary", "regime", "Ω_c/N", "δz", "Ω_c", "exp⟨ln Ω_c⟩", "Ω_v", "f_coll", "Ω_c tail index",
+            "θ [95 %]", "vs largest N [SE]: δz, Ω_c, exp⟨ln Ω_c⟩, Ω_v, f_coll"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.iter_rows(named=True):
         st = "–" if r["stationary"] is None else ("yes" if r["stationary"] else "no")
         seeds = "–" if r["seeds"] is None else str(r["seeds"])
         th = "–" if r["theta"] is None else f"{r['theta']:.2f} [{r['theta_low']:.2f}, {r['theta_high']:.2f}]"
-        vs = "–" if r["regime"] == "largest N" else ", ".join(f"{r[f'{q}_vs_largest']:+.1f}" for q in QUANTITIES)
+        vs = "–" if r["regime"] == "largest N" else ", ".join("–" if r[f"{q}_vs_largest"] is None else f"{r[f'{q}_vs_largest']:+.1f}" for q in QUANTITIES)
         lines.append("| " + " | ".join([str(r["n"]), f"{r['p']:g}", seeds, st, r["regime"], f"{r['omega_c_over_n']:.3g}",
-                                          *(pm(r[q], r[f"{q}_sem"]) for q in QUANTITIES), th, vs]) + " |")
+                                          *(pm(r[q], r[f"{q}_sem"]) for q in QUANTITIES), pm(r["omega_c_tail_index"], None),
+                                          th, vs]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -119,7 +125,7 @@ def figure(t: pl.DataFrame, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = {"delta_z": "δz", "omega_c": "Ω_c", "omega_v": "Ω_v", "f_coll": "f_coll", "theta": "θ"}
+    labels = {"delta_z": "δz", "omega_c": "Ω_c", "omega_c_typical": "exp⟨ln Ω_c⟩", "omega_v": "Ω_v", "f_coll": "f_coll", "theta": "θ"}
     fig, axes = plt.subplots(1, len(labels), figsize=(3.2 * len(labels), 3.0), constrained_layout=True)
     for ax, (q, name) in zip(axes, labels.items()):
         for (p,), part in t.sort("n").group_by(["p"], maintain_order=True):

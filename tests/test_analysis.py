@@ -257,6 +257,42 @@ def test_small_gap_exponent_recovers_gamma():
     assert one(wide, "exponent_high") < 0.3
 
 
+def test_tail_index_recovers_a_pareto_tail_above_a_lognormal_body():
+    rng = np.random.default_rng(12)
+    # a lognormal body with 3 % of the values in a Pareto tail of index 1.6 above 20
+    body = np.exp(0.3 * rng.standard_normal(97_000)) * 5.0
+    tail = 20.0 * rng.random(3_000) ** (-1 / 1.6)
+    x = np.concatenate([body, tail, [np.nan, -1.0, 0.0]])
+    fit = A.tail_index(x, top_fraction=0.02, n_boot=300)
+    assert one(fit, "exponent_low") < 1.6 < one(fit, "exponent_high")
+    assert abs(one(fit, "exponent") - 1.6) < 0.1
+    assert one(fit, "n_points") == 2000 and one(fit, "x_min") > 20.0
+    # the lognormal alone has no power-law tail: its local index is large
+    assert one(A.tail_index(body, top_fraction=0.01, n_boot=100), "exponent") > 5
+    with pytest.raises(InputError, match=r"invalid top_fraction = 1.5: allowed is a number in \(0, 1\)"):
+        A.tail_index(x, top_fraction=1.5)
+
+
+def test_fit_vs_geometric_average_is_the_typical_value_and_ignores_a_tail():
+    rng = np.random.default_rng(13)
+    rows = []
+    for p in (10.0, 100.0, 1000.0):
+        typical = p**0.3 * np.exp(0.5 * rng.standard_normal(4000))
+        # a tail whose weight grows with p moves the mean, not the typical value
+        heavy = rng.random(4000) < 0.002 * math.log10(p) ** 2
+        rows.append(pl.DataFrame({"p": p, "seed": rng.integers(0, 4, 4000), "y": np.where(heavy, typical * 200, typical)}))
+    df = pl.concat(rows)
+    geo = A.fit_vs(df, "p", "y", blocks="seed", average="geometric", n_boot=200)
+    direct = df.group_by("p").agg(pl.col("y").log().mean().exp()).sort("p")["y"].to_numpy()
+    np.testing.assert_allclose(geo.means["y_mean"].to_numpy(), direct, rtol=1e-12)
+    assert one(geo.fit, "exponent") == pytest.approx(0.3, abs=0.03)
+    assert one(A.fit_vs(df, "p", "y", blocks="seed", n_boot=200).fit, "exponent") > 0.5
+    with pytest.raises(InputError, match=r"invalid average = 'median': allowed is 'arithmetic' or 'geometric'"):
+        A.fit_vs(df, "p", "y", average="median")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match=r"invalid y = <Expr .*> 0 in every finite row"):
+        A.fit_vs(df, "p", pl.col("y") - 2.0, average="geometric")
+
+
 def test_gap_distribution_slope_is_minus_gamma():
     h = sample_gaps(np.random.default_rng(8), 100_000)
     t = A.gap_distribution(h, bins=15, h_max=0.05)
@@ -531,6 +567,7 @@ def test_exponent_table_puts_each_prediction_beside_its_measurement():
 def test_seed_predictions_hold_the_design_exponents():
     expected = {
         "delta_z ~ p": -0.30, "delta_z_raw ~ p": -0.30, "f_coll ~ p": 0.80, "omega_c ~ delta_z": -1, "omega_v ~ delta_z": -1,
+        "omega_c_typical ~ delta_z": -1, "omega_v_typical ~ delta_z": -1,
         "omega_c ~ p": 0.30, "omega_v ~ p": 0.30, "f_coll/p ~ omega_c": -1 / 1.44, "f_coll ~ omega_v*v_coll": 1,
         "v_coll ~ rms_vna": 1, "rms_vna ~ p": 0.5, "f_open ~ f_coll": 1, "decorrelation_strain ~ p": -1,
         "collision_strain ~ p": -1,

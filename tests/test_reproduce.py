@@ -42,6 +42,14 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     row = per_p.filter(pl.col("p") == 100.0)
     assert row["f_coll"][0] == pytest.approx(c["f_coll"].drop_nulls().mean(), rel=1e-12)
     assert row["omega_c"][0] == pytest.approx(c["omega_c"].drop_nulls().mean(), rel=1e-12)
+    # the typical volumes exp<ln Ω> (over the collisions with a network, as the fits on δz)
+    # and the Hill index of Ω_c's largest 1 %
+    net = c.filter((pl.col("z_rattler_free") > 0) & pl.col("delta_z").is_finite())
+    for name in ("omega_c", "omega_v"):
+        assert row[f"{name}_typical"][0] == pytest.approx(math.exp(np.log(net[name].drop_nulls().to_numpy()).mean()), rel=1e-12)
+    top = np.sort(c["omega_c"].drop_nulls().to_numpy())[::-1]
+    k = math.ceil(0.01 * top.size)
+    assert row["omega_c_tail_index"][0] == pytest.approx(k / np.log(top[:k] / top[k]).sum(), rel=1e-12)
     # physics that holds at this size: |v_coll| ∝ V_na (Fig. 2b), φ rises toward jamming over
     # the ladder (between neighbouring pressures N = 128 can dilate: its φ_J fluctuates by
     # more than that), μ is near its frictionless value (≈ 0.1 at jamming, larger below), and
@@ -92,7 +100,7 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     assert n_rattler_gaps > 0  # in the fit window: the check below tells the two sets apart
     gamma = an.small_gap_exponent(np.concatenate(gaps), h_max=0.01)["exponent"][0].as_py()
     assert ex.filter(pl.col("quantity") == "gap")["measured"][0] == pytest.approx(gamma, rel=1e-12)
-    for name in ("fig1", "fig2", "fig3", "vs_pressure", "force_distribution", "density_of_states"):
+    for name in ("fig1", "fig2", "fig3", "vs_pressure", "force_distribution", "density_of_states", "omega_c_distribution"):
         png = (out / "figures" / f"{name}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000, name
 
@@ -175,6 +183,7 @@ def test_finite_size_table_of_a_reproduction(quick, tmp_path):
     ex = pl.read_csv(out / "analysis" / "exponents.csv").filter(pl.col("quantity") == "theta")
     assert small["theta"][-1] == pytest.approx(ex["measured"][0], rel=1e-12)
     assert small["seeds"].to_list() == per_p.sort("p")["seeds"].to_list()
+    assert small["omega_c_tail_index"].to_list() == per_p.sort("p")["omega_c_tail_index"].to_list()
     r = subprocess.run([sys.executable, str(Path(__file__).parents[1] / "examples" / "finite_size.py"), str(out),
                         f"256={tmp_path / 'per_pressure.csv'}", "--out", str(tmp_path / "fs")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -196,6 +205,8 @@ def test_finite_size_marks_a_response_cut_off_by_the_box(tmp_path):
     assert t["delta_z_vs_largest"][0] == pytest.approx(-0.02 / math.sqrt(2e-4))
     assert t["omega_c_over_n"].to_list() == [pytest.approx(0.04), pytest.approx(0.08)]
     assert t["stationary"].to_list() == t["seeds"].to_list() == t["theta"].to_list() == [None, None]
+    assert t["omega_c_typical"].to_list() == t["omega_c_tail_index"].to_list() == [None, None]  # tables from before them
+    assert "| 500 | 1000 | – | – | finite size |" in fs.to_markdown(t)
 
 
 def test_run_costs_per_pressure(tmp_path):
