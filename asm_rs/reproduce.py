@@ -112,6 +112,9 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
         f_coll_over_p=pl.col("f_coll") / pl.col("pressure"),
         f_open_mean=pl.col("f_open").list.mean(),
     )
+    # N of each run: a partition, or the sweep's
+    n = pl.col("n") if "n" in coll.columns else pl.lit(Sweep.load(out / "sweep.toml").template.system.n)
+    coll = coll.with_columns(n_particles=n)
     # Fig. 3c: <f_coll> against <Ω_v><|v_coll|> (per row Ω_v·<|v|>, so that the mean is the product)
     coll = coll.with_columns(omega_v_times_v=pl.col("omega_v") * pl.col("v").mean().over(run_keys))
     ts = _blocks(scan(out, "timeseries", finished=True).collect().sort([*run_keys, "strain"]), run_keys).with_columns(delta_z=no_network)
@@ -328,6 +331,12 @@ def _per_pressure(fits: Mapping[str, an.FitVs], ts: pl.DataFrame, coll: pl.DataF
     # how heavy Ω_c's tail is: its mean converges slowly below 2 (tail_index's docstring)
     tails = {p: _tail_index(g["omega_c"].to_numpy()) for (p,), g in coll.group_by("p")}
     out = out.join(pl.DataFrame({"p": list(tails), "omega_c_tail_index": list(tails.values())}, schema_overrides={"omega_c_tail_index": pl.Float64}), on="p", how="left")
+    # the collisions whose Ω_c exceeds N (a response larger than the system), and their
+    # share of the mean: the finite-size regime of the seed's argument
+    big = pl.col("omega_c") > pl.col("n_particles")
+    beyond = coll.filter(pl.col("omega_c").is_finite()).group_by("p").agg(
+        omega_c_beyond_n=big.mean(), omega_c_beyond_n_weight=pl.col("omega_c").filter(big).sum() / pl.col("omega_c").sum())
+    out = out.join(beyond, on="p", how="left")
     for name, key, col in (("v_coll", "v_coll ~ rms_vna", "y"), ("f_open", "f_open ~ f_coll", "y"), ("f_coll_over_p", "f_coll/p ~ omega_c", "y")):
         m = pl.from_arrow(fits[key].means)
         assert isinstance(m, pl.DataFrame)

@@ -14,10 +14,13 @@ Each argument is the folder of a reproduced sweep (``asm-rs reproduce``; its
   on its largest few values);
 - θ of P(f/p) over the last snapshots of each run (its seeds), rattler-free contacts, as
   ``reproduce`` fits it at its top pressure;
-- Ω_c/N, and for each quantity its distance from the largest N's value in combined
-  standard errors. The seed predicts Ω_c ~ 1/δz in the bulk; a ``regime`` of
-  ``finite size`` marks a pressure where Ω_c at this N falls short of the largest N's by
-  more than 3 of them (the response is cut off by the box), ``bulk`` where it does not.
+- Ω_c/N, the share of collisions whose Ω_c exceeds N (``omega_c_beyond_n``), and for each
+  quantity its distance from the largest N's value in combined standard errors. The seed
+  predicts Ω_c ~ 1/δz in the bulk; a ``regime`` of ``finite size`` marks a pressure where
+  Ω_c at this N falls short of the largest N's by more than 3 of them (the response is cut
+  off by the box), or where more than 1 % of the collisions have Ω_c > N (a response
+  larger than the system), ``bulk`` where neither holds (the largest N: only the second
+  applies).
 
 Writes ``OUT.csv``, ``OUT.md`` and ``OUT.png`` (each quantity against N, one line per p).
 """
@@ -38,6 +41,8 @@ from asm_rs.sweeps import Sweep
 QUANTITIES = ("delta_z", "omega_c", "omega_c_typical", "omega_v", "f_coll")
 #: Ω_c short of the largest N's by more than this many combined standard errors: finite size
 CUT_OFF = 3.0
+#: or more than this share of the collisions with Ω_c > N
+BEYOND_N = 0.01
 
 
 def theta_per_pressure(out: Path) -> pl.DataFrame:
@@ -67,12 +72,12 @@ def one_n(source: str) -> pl.DataFrame:
         per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
         n_particles = Sweep.load(out / "sweep.toml").template.system.n
         theta = theta_per_pressure(out)
-    newer = [("seeds", pl.Int64), ("stationary", pl.Boolean), ("omega_c_tail_index", pl.Float64),
+    newer = [("seeds", pl.Int64), ("stationary", pl.Boolean), ("omega_c_tail_index", pl.Float64), ("omega_c_beyond_n", pl.Float64),
              ("omega_c_typical", pl.Float64), ("omega_c_typical_sem", pl.Float64)]
     for col, dtype in newer:
         if col not in per_p.columns:  # a table from before these columns: unknown
             per_p = per_p.with_columns(pl.lit(None, dtype=dtype).alias(col))
-    rows = per_p.select("p", *(c for q in QUANTITIES for c in (q, f"{q}_sem")), "omega_c_tail_index", "seeds", "stationary").with_columns(pl.lit(n_particles).alias("n"), pl.col("p").cast(pl.Float64))
+    rows = per_p.select("p", *(c for q in QUANTITIES for c in (q, f"{q}_sem")), "omega_c_tail_index", "omega_c_beyond_n", "seeds", "stationary").with_columns(pl.lit(n_particles).alias("n"), pl.col("p").cast(pl.Float64))
     if theta is not None and theta.height:
         rows = rows.join(theta, on="p", how="left")
     else:
@@ -91,10 +96,10 @@ def finite_size(sources: list[str]) -> pl.DataFrame:
             for q in QUANTITIES]
     t = t.with_columns(*dist, omega_c_over_n=pl.col("omega_c") / pl.col("n"))
     largest = pl.col("n") == pl.col("n").max().over("p")
-    t = t.with_columns(regime=pl.when(largest).then(pl.lit("largest N"))
-                       .when(pl.col("omega_c_vs_largest") < -CUT_OFF).then(pl.lit("finite size"))
-                       .otherwise(pl.lit("bulk")))
-    first = ["n", "p", "seeds", "stationary", "regime", "omega_c_over_n", "omega_c_tail_index"]
+    cut = (pl.col("omega_c_vs_largest") < -CUT_OFF) & ~largest
+    finite = cut.fill_null(False) | (pl.col("omega_c_beyond_n") > BEYOND_N).fill_null(False)
+    t = t.with_columns(regime=pl.when(finite).then(pl.lit("finite size")).otherwise(pl.lit("bulk")), largest=largest)
+    first = ["n", "p", "seeds", "stationary", "regime", "largest", "omega_c_over_n", "omega_c_beyond_n", "omega_c_tail_index"]
     rest = [c for q in QUANTITIES for c in (q, f"{q}_sem", f"{q}_vs_largest")] + ["theta", "theta_low", "theta_high"]
     return t.select(first + rest)
 
@@ -105,15 +110,15 @@ def to_markdown(t: pl.DataFrame) -> str:
             return "–"
         return f"{v:.4g} ± {e:.2g}" if e is not None and math.isfinite(e) else f"{v:.4g}"
 
-    head = ["N", "p", "seeds", "stationary", "regime", "Ω_c/N", "δz", "Ω_c", "exp⟨ln Ω_c⟩", "Ω_v", "f_coll", "Ω_c tail index",
+    head = ["N", "p", "seeds", "stationary", "regime", "Ω_c/N", "Ω_c > N", "δz", "Ω_c", "exp⟨ln Ω_c⟩", "Ω_v", "f_coll", "Ω_c tail index",
             "θ [95 %]", "vs largest N [SE]: δz, Ω_c, exp⟨ln Ω_c⟩, Ω_v, f_coll"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.iter_rows(named=True):
         st = "–" if r["stationary"] is None else ("yes" if r["stationary"] else "no")
         seeds = "–" if r["seeds"] is None else str(r["seeds"])
         th = "–" if r["theta"] is None else f"{r['theta']:.2f} [{r['theta_low']:.2f}, {r['theta_high']:.2f}]"
-        vs = "–" if r["regime"] == "largest N" else ", ".join("–" if r[f"{q}_vs_largest"] is None else f"{r[f'{q}_vs_largest']:+.1f}" for q in QUANTITIES)
-        lines.append("| " + " | ".join([str(r["n"]), f"{r['p']:g}", seeds, st, r["regime"], f"{r['omega_c_over_n']:.3g}",
+        vs = "largest N" if r["largest"] else ", ".join("–" if r[f"{q}_vs_largest"] is None else f"{r[f'{q}_vs_largest']:+.1f}" for q in QUANTITIES)
+        lines.append("| " + " | ".join([str(r["n"]), f"{r['p']:g}", seeds, st, r["regime"], f"{r['omega_c_over_n']:.3g}", pm(r["omega_c_beyond_n"], None),
                                           *(pm(r[q], r[f"{q}_sem"]) for q in QUANTITIES), pm(r["omega_c_tail_index"], None),
                                           th, vs]) + " |")
     return "\n".join(lines) + "\n"

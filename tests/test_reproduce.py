@@ -50,6 +50,10 @@ def test_quick_reproduction_writes_tables_and_figures(quick):
     top = np.sort(c["omega_c"].drop_nulls().to_numpy())[::-1]
     k = math.ceil(0.01 * top.size)
     assert row["omega_c_tail_index"][0] == pytest.approx(k / np.log(top[:k] / top[k]).sum(), rel=1e-12)
+    # the collisions whose Ω_c exceeds N = 128, and their share of Σ Ω_c
+    oc = c["omega_c"].drop_nulls().to_numpy()
+    assert row["omega_c_beyond_n"][0] == pytest.approx(np.mean(oc > 128), abs=1e-15)
+    assert row["omega_c_beyond_n_weight"][0] == pytest.approx(oc[oc > 128].sum() / oc.sum(), abs=1e-15)
     # physics that holds at this size: |v_coll| ∝ V_na (Fig. 2b), φ rises toward jamming over
     # the ladder (between neighbouring pressures N = 128 can dilate: its φ_J fluctuates by
     # more than that), μ is near its frictionless value (≈ 0.1 at jamming, larger below), and
@@ -179,7 +183,12 @@ def test_finite_size_table_of_a_reproduction(quick, tmp_path):
     for q in fs.QUANTITIES:
         assert small[q].to_list() == per_p.sort("p")[q].to_list()
         assert small[f"{q}_vs_largest"].to_list() == [0.0] * small.height
-    assert set(small["regime"]) == {"bulk"} and set(t.filter(pl.col("n") == 256)["regime"]) == {"largest N"}
+    # at 0 SE from the "larger N" the regime is the share of collisions with Ω_c > N = 128 alone:
+    # in the quick 2D sweep 0 at p = 10, most of them at p = 1000
+    beyond = per_p.sort("p")["omega_c_beyond_n"]
+    assert small["omega_c_beyond_n"].to_list() == beyond.to_list() and beyond[0] < 0.01 < beyond[-1]
+    assert small["regime"].to_list() == ["finite size" if b > 0.01 else "bulk" for b in beyond]
+    assert not small["largest"].any() and t.filter(pl.col("n") == 256)["largest"].all()
     ex = pl.read_csv(out / "analysis" / "exponents.csv").filter(pl.col("quantity") == "theta")
     assert small["theta"][-1] == pytest.approx(ex["measured"][0], rel=1e-12)
     assert small["seeds"].to_list() == per_p.sort("p")["seeds"].to_list()
@@ -202,6 +211,10 @@ def test_finite_size_marks_a_response_cut_off_by_the_box(tmp_path):
     t = fs.finite_size([f"500={tmp_path / 'small.csv'}", f"8000={tmp_path / 'large.csv'}"]).filter(pl.col("n") == 500).sort("p")
     assert t["omega_c_vs_largest"].to_list() == [pytest.approx(-1.0), pytest.approx(-5.0)]
     assert t["regime"].to_list() == ["bulk", "finite size"]
+    # the largest N alone: finite size where more than 1 % of its collisions have Ω_c > N
+    pl.DataFrame({**base, "omega_c": [22.0, 50.0], "omega_c_sem": [se, se], "omega_c_beyond_n": [0.002, 0.04]}).write_csv(tmp_path / "beyond.csv")
+    alone = fs.finite_size([f"8000={tmp_path / 'beyond.csv'}"]).sort("p")
+    assert alone["regime"].to_list() == ["bulk", "finite size"] and alone["largest"].all()
     assert t["delta_z_vs_largest"][0] == pytest.approx(-0.02 / math.sqrt(2e-4))
     assert t["omega_c_over_n"].to_list() == [pytest.approx(0.04), pytest.approx(0.08)]
     assert t["stationary"].to_list() == t["seeds"].to_list() == t["theta"].to_list() == [None, None]
