@@ -42,6 +42,8 @@ LOCAL = {
     "delta_z_raw ~ p": ("delta_z_raw", "p"),
     "omega_c ~ delta_z": ("omega_c", "delta_z"),
     "omega_v ~ delta_z": ("omega_v", "delta_z"),
+    "omega_c_typical ~ delta_z": ("omega_c_typical", "delta_z"),
+    "omega_v_typical ~ delta_z": ("omega_v_typical", "delta_z"),
     "omega_c ~ p": ("omega_c", "p"),
     "omega_v ~ p": ("omega_v", "p"),
     "f_coll ~ p": ("f_coll", "p"),
