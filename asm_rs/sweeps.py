@@ -512,7 +512,8 @@ def sweep_info(out: str | Path) -> pa.Table:
     it starts from on a ladder), ``state``, ``strain`` and ``collisions`` of the run, the
     stationary equilibration (``stationary``: passed, failed at its cap, or null while under
     way or for another equilibration; ``equilibration_strain``, the strain it took or has
-    taken so far; ``tests``), ``recorded_stationary`` (whether the recorded window passes
+    taken so far; ``tests``; a run done that the sweep, extended, asks for more is "done, to
+    extend" until its driver extends it), ``recorded_stationary`` (whether the recorded window passes
     the test, with ``run.stationary``: null without, or before its first test) and
     ``wall_hours`` and ``cpu_hours`` (summed over resumes; the CPU time of a status written
     before it was recorded is its wall time)."""
@@ -528,6 +529,8 @@ def sweep_info(out: str | Path) -> pa.Table:
             state = f"{state} ({st['stage']})"
         elif state in ("interrupted", "failed") and st.get("phase") not in (None, "running"):
             state = f"{state} while {st['phase']}"
+        elif state == "done" and not finished(r.scene, st):  # the sweep now asks it for more
+            state = "done, to extend"
         rows.append({
             **dict(r.partition),
             "start": r.after or r.scene.prepare.start_from or r.scene.prepare.start,

@@ -103,6 +103,14 @@ def test_a_sweep_with_longer_runs_extends_them_bit_for_bit(tmp_path):
     the new runs. Other changes are refused."""
     short, long = TEMPLATE, TEMPLATE.with_changes(run={"strain": 0.2})
     asm_rs.sweep(short, VARY, tmp_path / "s", processes=2)
+    # the longer sweep's driver writes its sweep.toml first: until it has extended them, the
+    # finished runs are "done, to extend", and not among the finished runs a scan takes
+    stored = (tmp_path / "s" / "sweep.toml").read_text()
+    (tmp_path / "s" / "sweep.toml").write_text(asm_rs.Sweep.build(long, VARY).to_toml())
+    assert {r["state"] for r in asm_rs.sweep_info(tmp_path / "s").to_pylist()} == {"done, to extend"}
+    with pytest.raises(asm_rs.InputError, match="no finished run yet"):
+        asm_rs.scan(tmp_path / "s", "collisions", finished=True)
+    (tmp_path / "s" / "sweep.toml").write_text(stored)  # as before that driver
     again = asm_rs.sweep(long, VARY, tmp_path / "s", processes=2).to_pylist()
     assert all(r["state"] == "done" and not r["skipped"] and r["strain"] == pytest.approx(0.2) for r in again)
     asm_rs.sweep(long, VARY, tmp_path / "direct", processes=2)
