@@ -163,6 +163,19 @@ def test_reproduce_no_run_analyses_the_sweep_as_it_is(quick, tmp_path):
     assert r.returncode == 1 and "no sweep.toml there; allowed with --no-run is a sweep folder" in r.stderr
 
 
+def test_figure_captions_count_the_finished_runs(quick, tmp_path):
+    # a run in progress is left out of the analysis, and so of the captions' count
+    from asm_rs.reproduce import caption
+
+    out, _ = quick
+    for name, state in (("a", "done"), ("b", "running")):
+        run = tmp_path / "runs" / name
+        run.mkdir(parents=True)
+        (run / "scene.toml").write_bytes((out / "runs" / "seed=1/p=10.0" / "scene.toml").read_bytes())
+        (run / "status.json").write_text(json.dumps({"state": state}))
+    assert caption(tmp_path, False) == "2D, N = 128, seeds 1, 1 runs"
+
+
 def _example(name):
     spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "examples" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
