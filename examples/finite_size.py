@@ -9,7 +9,7 @@ Each argument is the folder of a reproduced sweep (``asm-rs reproduce``; its
 
 - the runs (``seeds``) and whether every recorded window passes the stationarity test
   (``stationary``, as ``reproduce`` marks it; both empty for a table without them);
-- δz, Ω_c, the typical Ω_c (exp⟨ln Ω_c⟩), Ω_v and f_coll, each with its standard error
+- δz, Ω_c, the typical Ω_c (exp⟨ln Ω_c⟩), Ω_v, f_coll and V_na, each with its standard error
   over strain blocks and seeds, and the Hill index of Ω_c's tail (below 2 its mean rests
   on its largest few values);
 - θ of P(f/p) over the last snapshots of each run (its seeds), rattler-free contacts, as
@@ -38,7 +38,7 @@ from asm_rs import analysis as an
 from asm_rs.reproduce import analyse, last_snapshots, network
 from asm_rs.sweeps import Sweep
 
-QUANTITIES = ("delta_z", "omega_c", "omega_c_typical", "omega_v", "f_coll")
+QUANTITIES = ("delta_z", "omega_c", "omega_c_typical", "omega_v", "f_coll", "rms_vna")
 #: Ω_c short of the largest N's by more than this many combined standard errors: finite size
 CUT_OFF = 3.0
 #: or more than this share of the collisions with Ω_c > N
@@ -110,8 +110,8 @@ def to_markdown(t: pl.DataFrame) -> str:
             return "–"
         return f"{v:.4g} ± {e:.2g}" if e is not None and math.isfinite(e) else f"{v:.4g}"
 
-    head = ["N", "p", "seeds", "stationary", "regime", "Ω_c/N", "Ω_c > N", "δz", "Ω_c", "exp⟨ln Ω_c⟩", "Ω_v", "f_coll", "Ω_c tail index",
-            "θ [95 %]", "vs largest N [SE]: δz, Ω_c, exp⟨ln Ω_c⟩, Ω_v, f_coll"]
+    head = ["N", "p", "seeds", "stationary", "regime", "Ω_c/N", "Ω_c > N", "δz", "Ω_c", "exp⟨ln Ω_c⟩", "Ω_v", "f_coll", "V_na", "Ω_c tail index",
+            "θ [95 %]", "vs largest N [SE]: δz, Ω_c, exp⟨ln Ω_c⟩, Ω_v, f_coll, V_na"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in t.iter_rows(named=True):
         st = "–" if r["stationary"] is None else ("yes" if r["stationary"] else "no")
@@ -130,7 +130,7 @@ def figure(t: pl.DataFrame, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = {"delta_z": "δz", "omega_c": "Ω_c", "omega_c_typical": "exp⟨ln Ω_c⟩", "omega_v": "Ω_v", "f_coll": "f_coll", "theta": "θ"}
+    labels = {"delta_z": "δz", "omega_c": "Ω_c", "omega_c_typical": "exp⟨ln Ω_c⟩", "omega_v": "Ω_v", "f_coll": "f_coll", "rms_vna": "V_na", "theta": "θ"}
     fig, axes = plt.subplots(1, len(labels), figsize=(3.2 * len(labels), 3.0), constrained_layout=True)
     for ax, (q, name) in zip(axes, labels.items()):
         for (p,), part in t.sort("n").group_by(["p"], maintain_order=True):

@@ -216,7 +216,7 @@ def test_finite_size_marks_a_response_cut_off_by_the_box(tmp_path):
     # two recorded tables: at p = 1000 the small N's Ω_c lies 5 combined SE below the large
     # N's (finite size), at p = 100 1 SE (bulk); δz's distance is its own
     fs = _example("finite_size")
-    cols = {"delta_z": [0.5, 0.2], "omega_v": [3.0, 9.0], "f_coll": [10.0, 60.0]}
+    cols = {"delta_z": [0.5, 0.2], "omega_v": [3.0, 9.0], "f_coll": [10.0, 60.0], "rms_vna": [4.0, 12.0]}
     base = {"p": [100.0, 1000.0], **cols, **{f"{q}_sem": [0.01, 0.01] for q in cols}}
     se = 2.0 / math.sqrt(2.0)  # combined: 2
     pl.DataFrame({**base, "omega_c": [20.0, 40.0], "omega_c_sem": [se, se]}).write_csv(tmp_path / "small.csv")
