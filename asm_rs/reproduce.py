@@ -20,7 +20,6 @@ analysed while it runs (``asm-rs reproduce --no-run --out DIR``) gives its finis
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -387,11 +386,9 @@ QUICK_CAVEAT = "quick mode: N = 128 and short runs, far from stationary; a test 
 
 def caption(out: Path, quick: bool) -> str:
     """What the figures of the sweep in ``out`` show: dimension, N, seeds, and quick mode."""
-    def done(run: Path) -> bool:
-        status = run / "status.json"
-        return status.is_file() and json.loads(status.read_text(encoding="utf-8")).get("state") == "done"
-
-    scenes = [Scene.load(p) for p in sorted(Path(out).glob("runs/**/scene.toml")) if done(p.parent)]  # the runs analysed
+    # the runs analysed: those scan(..., finished=True) takes
+    runs = zip(Sweep.load(Path(out) / "sweep.toml").runs(), sweep_info(out).to_pylist())
+    scenes = [r.scene for r, info in runs if info["state"] == "done"]
     join = lambda v: ", ".join(str(x) for x in sorted(v))  # noqa: E731
     text = (f"{join({s.system.dim for s in scenes})}D, N = {join({s.system.n for s in scenes})}, "
             f"seeds {join({s.system.seed for s in scenes})}, {len(scenes)} runs")

@@ -168,11 +168,12 @@ def test_figure_captions_count_the_finished_runs(quick, tmp_path):
     from asm_rs.reproduce import caption
 
     out, _ = quick
-    for name, state in (("a", "done"), ("b", "running")):
+    (tmp_path / "sweep.toml").write_bytes((out / "sweep.toml").read_bytes())
+    for name, state in (("seed=1/p=10.0", "done"), ("seed=1/p=30.0", "running")):
         run = tmp_path / "runs" / name
         run.mkdir(parents=True)
-        (run / "scene.toml").write_bytes((out / "runs" / "seed=1/p=10.0" / "scene.toml").read_bytes())
-        (run / "status.json").write_text(json.dumps({"state": state}))
+        st = json.loads((out / "runs" / name / "status.json").read_text())
+        (run / "status.json").write_text(json.dumps({**st, "state": state}))
     assert caption(tmp_path, False) == "2D, N = 128, seeds 1, 1 runs"
 
 
