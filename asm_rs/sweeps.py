@@ -10,10 +10,13 @@ A sweep file names a template scene and the values of each parameter::
     [vary]
     p = [10.0, 100.0, 1000.0]     # short names: p, phi, seed, n, dim
     seed = [1, 2, 3]
-    "run.strain" = [0.5]          # or any scene field by its dotted path (partition: strain)
+    "accuracy.max_step" = [0.05]  # or any scene field by its dotted path (partition: max_step)
 
 and, optionally, ``ladder = "p"``: each run after the first pressure starts from the end of
 the run at the previous pressure (same other parameters) instead of from a random packing.
+A field whose last name is a column of the recorded tables is partitioned by its dotted path
+with ``_`` ("run.strain" as ``run_strain``): a hive-partitioned scan puts a partition's value
+in place of a column of the same name.
 With ``ladder_stride = k`` a run starts from the run k pressures before it, so that k
 chains of pressures run side by side (the first k pressures start from random).
 
@@ -75,6 +78,33 @@ ALIASES = {
     "dim": "system.dim",
 }
 
+#: the columns of the recorded tables (``runner.TABLES``). A hive-partitioned scan replaces a
+#: column by the partition of the same name, so no partition takes one of these names (but
+#: the short name phi, whose column at constant volume is the parameter itself)
+TABLE_COLUMNS = frozenset({
+    # collisions and openings
+    "id", "collision", "strain", "i", "k", "v_coll", "f_coll", "omega_v", "omega_c", "delta_sigma", "singular",
+    "n_opened", "open_i", "open_k", "f_open", "pressure", "shear_stress", "z", "z_rattler_free", "delta_z",
+    "n_rattlers", "f_min", "rms_vna", "n_contacts",
+    # timeseries
+    "mu", "phi", "kappa", "vna2", "n_events", "max_overlap", "mean_overlap", "max_contact_gap",
+    # snapshots, snapshot_contacts, response_forces, response_velocities
+    "particle", "radius", "x", "y", "vx", "vy", "vz", "box_length", "lees_edwards_offset", "force", "delta_f",
+    "dv_x", "dv_y", "dv_z",
+    # velocity_correlation
+    "origin", "lag", "c", "vna2_origin",
+})
+
+
+def partition_name(key: str) -> str:
+    """The partition (folder and column) name of the parameter ``key`` of ``[vary]``: a short
+    name as it is, else the field's last name, or its dotted path with ``_`` where that last
+    name is a column of a recorded table ("run.strain" -> "run_strain")."""
+    if key in ALIASES:
+        return key
+    leaf = key.rsplit(".", 1)[-1]
+    return key.replace(".", "_") if leaf in TABLE_COLUMNS else leaf
+
 
 @dataclass(frozen=True)
 class Run:
@@ -127,7 +157,7 @@ class Sweep:
             field = ALIASES.get(key, key)
             if "." not in field:
                 _assign({}, field, None, f"vary.{key}")  # raises, naming what is allowed
-            name = key if key in ALIASES else field.rsplit(".", 1)[1]
+            name = partition_name(key)
             if name in names:
                 raise InputError(f"invalid vary.{key}: partition name {name!r} is given twice")
             names.add(name)
@@ -192,8 +222,8 @@ class Sweep:
             d = self.template.to_dict()
             partition = []
             for (key, _), value in zip(self.vary, combo):
-                leaf = _assign(d, ALIASES.get(key, key), value, f"vary.{key}")
-                partition.append((key if key in ALIASES else leaf, value))
+                _assign(d, ALIASES.get(key, key), value, f"vary.{key}")
+                partition.append((partition_name(key), value))
             try:
                 scene = Scene.from_dict(d)
             except InputError as e:
@@ -270,8 +300,8 @@ def _with_lengths(scene: Scene, run: Any) -> Scene:
     return Scene.from_dict(d)
 
 
-def _assign(d: dict[str, Any], field: str, value: Any, where: str) -> str:
-    """Sets the dotted scene ``field`` in the nested dict ``d``; returns its last part."""
+def _assign(d: dict[str, Any], field: str, value: Any, where: str) -> None:
+    """Sets the dotted scene ``field`` in the nested dict ``d``."""
     *sections, leaf = field.split(".")
     if not sections:
         raise InputError(
@@ -284,7 +314,6 @@ def _assign(d: dict[str, Any], field: str, value: Any, where: str) -> str:
         if not isinstance(node, dict):
             raise InputError(f"invalid {where}: {field!r} is not a scene field")
     node[leaf] = value
-    return leaf
 
 
 # ---------------------------------------------------------------------- one run (on a worker)
@@ -563,7 +592,7 @@ def scan(out: str | Path, table: str, *, finished: bool = False) -> Any:
     lazy = pl.scan_parquet(path, hive_partitioning=True)
     if not finished:
         return lazy
-    keys = [k for k, _ in Sweep.load(Path(out) / "sweep.toml").runs()[0].partition]  # "strain" for "run.strain"
+    keys = [k for k, _ in Sweep.load(Path(out) / "sweep.toml").runs()[0].partition]  # "run_strain" for "run.strain"
     runs = pl.from_arrow(sweep_info(out))
     assert isinstance(runs, pl.DataFrame)
     done = runs.filter(pl.col("state") == "done").select(keys)

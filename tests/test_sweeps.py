@@ -301,7 +301,7 @@ def test_sweep_file_round_trip(tmp_path):
     (tmp_path / "s.toml").write_text(sw.to_toml())
     back = asm_rs.Sweep.load(tmp_path / "s.toml")
     assert back == sw
-    assert [r.path for r in back.runs()] == ["p=30.0/strain=0.05", "p=100.0/strain=0.05"]
+    assert [r.path for r in back.runs()] == ["p=30.0/run_strain=0.05", "p=100.0/run_strain=0.05"]
     with pytest.raises(asm_rs.InputError, match="exactly one of"):
         asm_rs.Sweep.from_dict({"vary": {"p": [1.0]}})
     # [set] changes the template for every run, without a partition level
@@ -392,3 +392,27 @@ def test_progress_counts_equilibration_and_run_collisions(tmp_path, capsys):
     (tmp_path / "runs" / runs[3].path / "status.json").write_text(json.dumps(st))
     _Progress(tmp_path, runs, True).update({}, final=True)
     assert "| 1 equilibrating to stationarity, at 0.274 strain" in capsys.readouterr().err
+
+
+def test_a_parameter_named_as_a_column_is_partitioned_by_its_path(tmp_path):
+    """Varying run.strain: a partition "strain" would replace every table's strain column in a
+    hive-partitioned scan (polars puts the path's value there); it is "run_strain" instead,
+    and no table has a column the partitions do not know of."""
+    scene = TEMPLATE.with_changes(observables={
+        "openings": S.Openings(), "snapshots": S.Snapshots(interval=0.02),
+        "response_fields": S.ResponseFields(every=5),
+        "velocity_correlation": S.VelocityCorrelation(origin_every=0.02, window=0.02, interval=0.005)})
+    out = tmp_path / "s"
+    asm_rs.sweep(scene, {"run.strain": [0.03, 0.06], "seed": [1]}, out, processes=1)
+    status = json.loads((out / "status.json").read_text())
+    assert [s["partition"] for s in status] == ["run_strain=0.03/seed=1", "run_strain=0.06/seed=1"]
+    ts = asm_rs.scan(out, "timeseries", finished=True).collect()
+    for length, part in ts.group_by("run_strain"):
+        # the data's own strain column: samples every 0.01 up to the run's length
+        assert part["strain"].n_unique() == len(part) > 1
+        assert part["strain"].max() == pytest.approx(length[0], abs=1e-9)
+    for table in asm_rs.runner.TABLES:
+        columns = set(pl.scan_parquet(out / table, hive_partitioning=False).collect_schema().names())
+        assert columns <= asm_rs.sweeps.TABLE_COLUMNS, (table, columns - asm_rs.sweeps.TABLE_COLUMNS)
+    assert asm_rs.sweeps.partition_name("accuracy.max_step") == "max_step"
+    assert asm_rs.sweeps.partition_name("phi") == "phi"
