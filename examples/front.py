@@ -19,7 +19,8 @@ Pareto PNG per observable. Settings run `--jobs` at a time, one process each.
 `--scaling`: the time per unit strain against N (2D p = 100; the recorded N = 256 and 1024
 states, N = 4096 and 16384 the N = 1024 state tiled) of the three methods at the settings of
 their 3-SE line in the front (exact `fast`, `--step`, `--stiffness`), one after another, with
-fitted exponents.
+fitted exponents. With `--dim 3` (`--pressure` 100 or 1000): the recorded 3D states, N = 256
+and the seed's N = 2000, whether fixed steps make a cheaper equilibration there.
 
 `--handover`: prepared from random, equilibrated by exact events, or by fixed steps and then
 handed over to exact events (`prepare.equilibration_integrator = "steps"`), the same strain,
@@ -255,19 +256,28 @@ def plot_front(rows: list[dict], out: Path, tag: str, title: str) -> None:
 
 def scaling(args: argparse.Namespace) -> None:
     """Time per unit strain against N for the three methods at their given settings."""
-    p = 100.0
-    base = state(2, 1024, p)
+    if args.dim == 3:  # the recorded states: N = 256 and the seed's N = 2000
+        p = args.pressure
+        sizes = [256, 2000]
+        states = {256: lambda: state(3, 256, p),
+                  2000: lambda: state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")}
+        exact_strain, steps = 0.004 * 100.0 / p, 20  # a few hundred collisions; a step ≈ 2 s at N = 2000
+    else:
+        p, sizes, steps = 100.0, args.sizes, 100
+        base = state(2, 1024, p)
+        states = {n: (lambda n=n: state(2, n, p) if n <= 1024 else tile(base, round(math.sqrt(n / 1024)))) for n in sizes}
+        exact_strain = 0.05
     methods = {"exact, fast": dict(accuracy="fast"), f"steps, dγ={args.step:g}": dict(integrator="steps", accuracy=dict(step=args.step)),
                f"soft, p/k={p / args.stiffness:g}": dict(model="soft", stiffness=args.stiffness)}
     rows = []
-    for n in args.sizes:
-        st = state(2, n, p) if n <= 1024 else tile(base, round(math.sqrt(n / 1024)))
+    for n in sizes:
+        st = states[n]()
         row = dict(n=n)
         for name, kw in methods.items():
             sim = simulation(st, p, kw)
-            # about as many collisions (exact: ∝ N per unit strain), steps (100, after 50) or
+            # about as many collisions (exact: ∝ N per unit strain), steps (after half as many) or
             # soft steps (their length is 1/(2 k z_max): about 2000) at every N
-            strain = {"exact": 0.05 * 256 / n, "steps": 100 * args.step, "soft": 200.0 / args.stiffness}[method(name)]
+            strain = {"exact": exact_strain * 256 / n, "steps": steps * args.step, "soft": 200.0 / args.stiffness}[method(name)]
             sim.run(0.5 * strain)
             t0 = time.perf_counter()
             sim.run(strain)
@@ -281,7 +291,7 @@ def scaling(args: argparse.Namespace) -> None:
     lines += ["", "Fitted exponents (cost per unit strain ∝ N^a): " + "; ".join(f"{k}: a = {a:.2f}" for k, a in fits.items())]
     table = "\n".join(lines)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "scaling.md").write_text(table + "\n")
+    (args.out / ("scaling.md" if args.dim == 2 else f"scaling_3d_p{p:g}.md")).write_text(table + "\n")
     print(table)
 
 
