@@ -4,6 +4,7 @@ fixed strain steps of hard contacts, and soft contacts, from one prepared state.
     python examples/front.py [--dim 2] [--n 1024] [--pressure 100] [--strain 0.05] [--jobs 2]
     python examples/front.py --scaling [--sizes 256 1024 4096 16384]
     python examples/front.py --handover [--n 256] [--seeds 1 2 3 4]
+    python examples/front.py --presets
 
 The front: every setting starts from the recorded state (`rust/asm-core/benches/states/`,
 prepared and recorded if missing), shears 2/p of transient, then the measured window. It
@@ -21,6 +22,10 @@ states, N = 4096 and 16384 the N = 1024 state tiled) of the three methods at the
 their 3-SE line in the front (exact `fast`, `--step`, `--stiffness`), one after another, with
 fitted exponents. With `--dim 3` (`--pressure` 100 or 1000): the recorded 3D states, N = 256
 and the seed's N = 2000, whether fixed steps make a cheaper equilibration there.
+
+`--presets`: the exact engine's `balanced` (the default) and `fast` presets on the recorded
+3D N = 2000 states at p = 100 and 1000, in turn, twice: collisions per second and the work
+per collision (solve pairs, numeric factorisations, steps) over 0.04/p strain after 0.01/p.
 
 `--handover`: prepared from random, equilibrated by exact events, or by fixed steps and then
 handed over to exact events (`prepare.equilibration_integrator = "steps"`), the same strain,
@@ -295,6 +300,28 @@ def scaling(args: argparse.Namespace) -> None:
     print(table)
 
 
+def presets(args: argparse.Namespace) -> None:
+    """Collisions per second and work per collision of the exact engine's presets, 3D N = 2000."""
+    lines = ["| p | preset | collisions | s | collisions/s | solve pairs | numeric | steps |", "|---:|---|---:|---:|---:|---:|---:|---:|"]
+    for p in (100.0, 1000.0):
+        st = state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")
+        strain = 0.04 / p
+        for _ in range(2):  # in turn, twice: the machine's speed drifts
+            for preset in ("balanced", "fast"):
+                sim = simulation(st, p, dict(accuracy=preset))
+                sim.run(0.25 * strain)
+                s0, t0 = sim.stats(), time.perf_counter()
+                sim.run(strain)
+                dt, s1 = time.perf_counter() - t0, sim.stats()
+                c = s1["collisions"] - s0["collisions"]
+                per = {k: (s1[k] - s0[k]) / c for k in ("solves", "numeric_factorizations", "steps")}
+                lines.append(f"| {p:g} | {preset} | {c} | {dt:.1f} | {c / dt:.2f} | {per['solves']:.1f} | "
+                             f"{per['numeric_factorizations']:.2f} | {per['steps']:.2f} |")
+                print(lines[-1], flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "presets_3d_n2000.md").write_text("\n".join(lines) + "\n")
+
+
 def handover_run(job: tuple[int, str, int, int, float, float, float]) -> dict:
     seed, how, dim, n, p, equilibration, strain = job
     t0 = time.perf_counter()
@@ -357,12 +384,15 @@ def main() -> None:
     ap.add_argument("--step", type=float, default=1e-4, help="--scaling: the steps' dγ")
     ap.add_argument("--stiffness", type=float, default=1e7, help="--scaling: the soft model's k")
     ap.add_argument("--handover", action="store_true")
+    ap.add_argument("--presets", action="store_true")
     ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3, 4])
     ap.add_argument("--equilibration", type=float, default=0.3)
     ap.add_argument("--out", type=Path, default=Path("docs/front"))
     args = ap.parse_args()
     if args.scaling:
         scaling(args)
+    elif args.presets:
+        presets(args)
     elif args.handover:
         args.n, args.strain = args.n or 256, args.strain or 0.3
         handover(args)
