@@ -14,11 +14,12 @@ A sweep file names a template scene and the values of each parameter::
 
 and, optionally, ``ladder = "p"``: each run after the first pressure starts from the end of
 the run at the previous pressure (same other parameters) instead of from a random packing.
+With ``ladder_stride = k`` a run starts from the run k pressures before it, so that k
+chains of pressures run side by side (the first k pressures start from random).
+
 A field whose last name is a column of the recorded tables is partitioned by its dotted path
 with ``_`` ("run.strain" as ``run_strain``): a hive-partitioned scan puts a partition's value
 in place of a column of the same name.
-With ``ladder_stride = k`` a run starts from the run k pressures before it, so that k
-chains of pressures run side by side (the first k pressures start from random).
 
 Layout of a sweep folder::
 
