@@ -3,6 +3,8 @@
 
     python examples/seed_checks.py runs/seed_3d [--out docs/seed_3d/checks.md]
 
+- **Per pressure**: the columns of ``analysis/per_pressure.parquet`` that docs/seed_3d.md
+  shows, under its names.
 - **Local exponents**: the slope between each pair of neighbouring pressures, from the
   per-pressure means and their standard errors (``analysis/per_pressure.parquet``). A slope
   that drifts with p says the fit across all pressures averages a crossover.
@@ -53,6 +55,15 @@ LOCAL = {
     "decorrelation_strain ~ p": ("decorrelation_strain", "p"),
     "collision_strain ~ p": ("collision_strain", "p"),
     "omega_star ~ delta_z": ("omega_star", "delta_z"),
+}
+#: per-pressure columns and their names in docs/seed_3d.md
+SELECTED = {
+    "p": "p", "seeds": "seeds", "stationary_runs": "windows passing", "drift_p": "drift_p", "phi": "φ", "mu": "μ",
+    "z": "z", "delta_z": "δz", "delta_z_raw": "2D − z", "network_fraction": "network", "omega_c": "Ω_c",
+    "omega_c_typical": "exp⟨ln Ω_c⟩", "omega_c_tail_index": "Ω_c tail index", "omega_c_beyond_n": "Ω_c > N",
+    "omega_c_beyond_n_weight": "their share of Σ Ω_c", "omega_v": "Ω_v", "f_coll": "f_coll", "rms_vna": "V_na",
+    "decorrelation_strain": "γ_d", "stationary_strain": "strain to pass (mean)", "core_hours": "core-hours",
+    "wall_hours_max": "longest run, wall [h]",
 }
 F_FRACTIONS = (0.01, 0.02, 0.05, 0.1)
 H_MAX = (1e-3, 3e-3, 1e-2, 3e-2)
@@ -224,8 +235,11 @@ def main() -> None:
     n = int(snap.item()) + 1
     dim = 3 if "z" in asm_rs.scan(args.dir, "snapshots").collect_schema().names() else 2
     drifts, window_fits = drift(args.dir, dim)
+    selected = per_p.select([pl.col(c).alias(name) for c, name in SELECTED.items() if c in per_p.columns])
     text = (
-        "Local exponents between neighbouring pressures (± one standard error):\n\n"
+        "Per pressure (the columns docs/seed_3d.md shows):\n\n"
+        + an.to_markdown(selected.to_arrow())
+        + "\nLocal exponents between neighbouring pressures (± one standard error):\n\n"
         + an.to_markdown(local_exponents(per_p))
         + "\nDrift over the recorded run, first fifth → last fifth:\n\n"
         + an.to_markdown(drifts, digits=4)
