@@ -236,6 +236,48 @@ def test_contact_opens_exactly_as_another_forms():
 
 
 # --------------------------------------------------------------------------
+# boundary-crossing contacts
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_packing_shifted_through_the_lees_edwards_boundary_collides_the_same(dim):
+    """Lees–Edwards boundaries are invariant under translation, so a dense packing shifted
+    by half the box in y (and a bit in x), which moves a share of its contacts across the
+    sheared boundary and others off it, has the same collisions: the same pairs at the same
+    strains, with the same v_coll, f_coll, Ω_v and Ω_c, and the same forces at the end."""
+    sim = asm_rs.Simulation.prepare(dim=dim, n=64, pressure=30.0, seed=9, equilibration_strain=0.1)
+    R, a, L, off = sim.positions, sim.radii, sim.box_length, sim.lees_edwards_offset
+    shift = np.zeros(dim)
+    shift[:2] = 0.31 * L, 0.5 * L
+
+    def run(positions):
+        s = asm_rs.Simulation.from_state(positions, a, L, lees_edwards_offset=off, ensemble="pressure",
+                                         pressure=30.0, max_compression_rate=10.0)
+        s.set_observe(response_every=1)
+        s.reset_log()
+        s.run(0.02)
+        return s, collisions(s)
+
+    def crossing(s):
+        c = s.contacts
+        return int(np.sum(np.abs(s.positions[c[:, 0], 1] - s.positions[c[:, 1], 1]) > L / 2))
+
+    (A, ca), (B, cb) = run(R), run(dense.wrap_positions(R + shift, L, off))
+    assert len(ca) > 10 and len(ca) == len(cb)
+    assert crossing(A) > 0 and crossing(B) > 0 and crossing(A) != crossing(B)
+    assert [{e["i"], e["k"]} for e in ca] == [{e["i"], e["k"]} for e in cb]
+    # the two trajectories part at round-off, which the error control keeps near 1e-9 over
+    # this strain: a boundary handled apart would differ at order one
+    for col in ("strain", "v_coll", "f_coll", "omega_v", "omega_c"):
+        a_, b_ = np.array([e[col] for e in ca]), np.array([e[col] for e in cb])
+        np.testing.assert_allclose(b_, a_, rtol=1e-6, atol=1e-7 * np.abs(a_).max(), err_msg=col)
+    _, fa, fb = dense.aligned_forces(A.contacts, A.forces, B.contacts, B.forces)
+    np.testing.assert_allclose(fb, fa, rtol=1e-6, atol=1e-7 * np.abs(fa).max())
+    assert_physical(B)
+
+
+# --------------------------------------------------------------------------
 # sizes, tiny and dilute systems, rattlers
 # --------------------------------------------------------------------------
 
