@@ -262,21 +262,24 @@ def plot_front(rows: list[dict], out: Path, tag: str, title: str) -> None:
 def scaling(args: argparse.Namespace) -> None:
     """Time per unit strain against N for the three methods at their given settings."""
     if args.dim == 3:  # the recorded states: N = 256 and the seed's N = 2000
-        p = args.pressure
-        sizes = [256, 2000]
-        states = {256: lambda: state(3, 256, p),
-                  2000: lambda: state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")}
+        p, sizes = args.pressure, [256, 2000]
         exact_strain, steps = 0.004 * 100.0 / p, 20  # a few hundred collisions; a step ≈ 2 s at N = 2000
+
+        def load(n: int) -> dict:
+            if n == 2000 and p != 100.0:
+                return state(3, n, p, seed=8, start="near_jamming")
+            return state(3, n, p)
     else:
-        p, sizes, steps = 100.0, args.sizes, 100
+        p, sizes, steps, exact_strain = 100.0, args.sizes, 100, 0.05
         base = state(2, 1024, p)
-        states = {n: (lambda n=n: state(2, n, p) if n <= 1024 else tile(base, round(math.sqrt(n / 1024)))) for n in sizes}
-        exact_strain = 0.05
+
+        def load(n: int) -> dict:
+            return state(2, n, p) if n <= 1024 else tile(base, round(math.sqrt(n / 1024)))
     methods = {"exact, fast": dict(accuracy="fast"), f"steps, dγ={args.step:g}": dict(integrator="steps", accuracy=dict(step=args.step)),
                f"soft, p/k={p / args.stiffness:g}": dict(model="soft", stiffness=args.stiffness)}
     rows = []
     for n in sizes:
-        st = states[n]()
+        st = load(n)
         row = dict(n=n)
         for name, kw in methods.items():
             sim = simulation(st, p, kw)
