@@ -305,7 +305,8 @@ def scaling(args: argparse.Namespace) -> None:
 
 def presets(args: argparse.Namespace) -> None:
     """Collisions per second and work per collision of the exact engine's presets, 3D N = 2000."""
-    lines = ["| p | preset | collisions | s | collisions/s | solve pairs | numeric | steps |", "|---:|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| p | preset | collisions | s | collisions/s | solve pairs | numeric | steps | time per collision [solve pairs] |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for p in (100.0, 1000.0):
         st = state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")
         strain = 0.04 / p
@@ -316,10 +317,11 @@ def presets(args: argparse.Namespace) -> None:
                 s0, t0 = sim.stats(), time.perf_counter()
                 sim.run(strain)
                 dt, s1 = time.perf_counter() - t0, sim.stats()
+                pair = sim.floor()["solve_pair_seconds"]  # the floor's solve pair, timed right after
                 c = s1["collisions"] - s0["collisions"]
                 per = {k: (s1[k] - s0[k]) / c for k in ("solves", "numeric_factorizations", "steps")}
                 lines.append(f"| {p:g} | {preset} | {c} | {dt:.1f} | {c / dt:.2f} | {per['solves']:.1f} | "
-                             f"{per['numeric_factorizations']:.2f} | {per['steps']:.2f} |")
+                             f"{per['numeric_factorizations']:.2f} | {per['steps']:.2f} | {dt / c / pair:.0f} |")
                 print(lines[-1], flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "presets_3d_n2000.md").write_text("\n".join(lines) + "\n")
