@@ -266,9 +266,7 @@ def scaling(args: argparse.Namespace) -> None:
         exact_strain, steps = 0.004 * 100.0 / p, 20  # a few hundred collisions; a step ≈ 2 s at N = 2000
 
         def load(n: int) -> dict:
-            if n == 2000 and p != 100.0:
-                return state(3, n, p, seed=8, start="near_jamming")
-            return state(3, n, p)
+            return state_3d_n2000(p) if n == 2000 else state(3, n, p)
     else:
         p, sizes, steps, exact_strain = 100.0, args.sizes, 100, 0.05
         base = state(2, 1024, p)
@@ -303,12 +301,17 @@ def scaling(args: argparse.Namespace) -> None:
     print(table)
 
 
+def state_3d_n2000(p: float) -> dict:
+    """The recorded 3D N = 2000 state at p = 100, or the one prepared near jamming (seed 8) at 1000."""
+    return state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")
+
+
 def presets(args: argparse.Namespace) -> None:
     """Collisions per second and work per collision of the exact engine's presets, 3D N = 2000."""
     lines = ["| p | preset | collisions | s | collisions/s | solve pairs | numeric | steps | time per collision [solve pairs] |",
              "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for p in (100.0, 1000.0):
-        st = state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")
+        st = state_3d_n2000(p)
         strain = 0.04 / p
         for _ in range(2):  # in turn, twice: the machine's speed drifts
             for preset in ("balanced", "fast"):
