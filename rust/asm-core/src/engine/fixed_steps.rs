@@ -99,18 +99,47 @@ where
     pub(super) fn hard_step(&mut self, dt: f64) -> Result<()> {
         let step = self.acc.step;
         self.neighbours_for(step);
-        let mut cand = self.nlist.pairs.clone();
-        cand.sort_unstable();
+        let mut pairs = self.nlist.pairs.clone();
+        pairs.sort_unstable();
         self.epoch += 1;
-        let geo = self.geometry(&self.pos, self.bx, &cand);
-        let bias: Vec<f64> = geo.gap.iter().map(|h| h / step).collect();
-        let mut lin = geo.clone();
-        lin.gamma.iter_mut().zip(&bias).for_each(|(g, b)| *g += b);
+        let all = self.geometry(&self.pos, self.bx, &pairs);
+        // each candidate's end-of-step gap rate, γ_c + κ r_c + h_c/Δγ + (S V_na)_c
+        let rate = |x: usize, vna: &[Vect<D>], kappa: f64| -> f64 {
+            let (i, k) = pairs[x];
+            let n = Vect::<D>::from_column_slice(&all.normals[x * D..x * D + D]);
+            all.gamma[x] + kappa * all.r[x] + all.gap[x] / step + n.dot(&(vna[k as usize] - vna[i as usize]))
+        };
         // warm start: the last step's forces where the pair still is a candidate
-        let mut f: Vec<f64> = cand.iter().map(|p| self.net.binary_search(p).map_or(0.0, |c| if self.mask[c] { self.fnet[c].max(0.0) } else { 0.0 })).collect();
-        let mut active: Vec<bool> = f.iter().map(|&x| x > 0.0).collect();
-        let kappa = self.lawson_hanson(&cand, &lin, &mut f, &mut active, &bias)?;
-        let vna = self.vna_of(&cand, &geo.normals, &f);
+        let mut f_all: Vec<f64> = pairs.iter().map(|p| self.net.binary_search(p).map_or(0.0, |c| if self.mask[c] { self.fnet[c].max(0.0) } else { 0.0 })).collect();
+        // The LCP over every candidate, solved on a working set: the pairs the last step held
+        // and those that its velocities bring within three typical relative speeds (1 + ⟨|V_na|⟩)
+        // of closing, then any other that the solution on the set would close, until none
+        // would; the solution is then the whole LCP's (f = 0 and a closing rate ≥ 0 outside).
+        // Its factors are of the set's pattern, near the contacts', not of the neighbour list's,
+        // twice as many pairs (3D N = 2000 at p = 100: 5.7 of 10.8 thousand; a step 7–8× faster,
+        // docs/accuracy.md).
+        let vtol = self.velocity_tol();
+        let n = self.vna.len().max(1) as f64;
+        let margin = 3.0 * (1.0 + self.vna.iter().map(|v| v.norm()).sum::<f64>() / n);
+        let mut member: Vec<bool> = (0..pairs.len()).map(|x| f_all[x] > 0.0 || rate(x, &self.vna, self.kappa) < margin).collect();
+        let (cand, f, active, kappa, vna) = loop {
+            let idx: Vec<usize> = (0..pairs.len()).filter(|&x| member[x]).collect();
+            let cand: Vec<(u32, u32)> = idx.iter().map(|&x| pairs[x]).collect();
+            let geo = subset(&all, &idx, D);
+            let bias: Vec<f64> = geo.gap.iter().map(|h| h / step).collect();
+            let mut lin = geo.clone();
+            lin.gamma.iter_mut().zip(&bias).for_each(|(g, b)| *g += b);
+            let mut f: Vec<f64> = idx.iter().map(|&x| f_all[x]).collect();
+            let mut active: Vec<bool> = f.iter().map(|&x| x > 0.0).collect();
+            let kappa = self.lawson_hanson(&cand, &lin, &mut f, &mut active, &bias)?;
+            let vna = self.vna_of(&cand, &geo.normals, &f);
+            let closing: Vec<usize> = (0..pairs.len()).filter(|&x| !member[x] && rate(x, &vna, kappa) < -vtol).collect();
+            if closing.is_empty() {
+                break (cand, f, active, kappa, vna);
+            }
+            idx.iter().zip(&f).for_each(|(&x, &v)| f_all[x] = v);
+            closing.into_iter().for_each(|x| member[x] = true);
+        };
         self.move_by(dt, &vna, kappa)?;
         // the state: the step's forces on the pairs it held, at the new positions
         let held: Vec<usize> = (0..cand.len()).filter(|&c| active[c]).collect();
