@@ -146,6 +146,12 @@ class Prepare:
     #: ``stationarity.passed = false``; unset: no limit
     stationary_max_strain: float | None = None
 
+    def __post_init__(self) -> None:
+        # 0 collisions is no collision count: the same scene as unset (a sweep's [along] may
+        # give 0 where other runs give a count)
+        if self.equilibration_collisions == 0:
+            object.__setattr__(self, "equilibration_collisions", None)
+
     _checks = {
         "equilibration_strain": (_nonneg, "a finite number >= 0"),
         "equilibration_collisions": (lambda v: v >= 0, "an integer >= 0"),

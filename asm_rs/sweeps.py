@@ -12,7 +12,13 @@ A sweep file names a template scene and the values of each parameter::
     seed = [1, 2, 3]
     "accuracy.max_step" = [0.05]  # or any scene field by its dotted path (partition: max_step)
 
-and, optionally, ``ladder = "p"``: each run after the first pressure starts from the end of
+and, optionally, fields that follow one varied parameter instead of multiplying the runs, a
+value for each of its values in order::
+
+    [along.p]
+    "accuracy.step" = [1e-4, 1e-4, 3e-5, 1e-5]   # one per value of p
+
+and ``ladder = "p"``: each run after the first pressure starts from the end of
 the run at the previous pressure (same other parameters) instead of from a random packing.
 With ``ladder_stride = k`` a run starts from the run k pressures before it, so that k
 chains of pressures run side by side (the first k pressures start from random).
@@ -40,6 +46,8 @@ The same sweep with more values (another seed, a pressure at the top of a ladder
 lengths (``run.strain``, ``run.collisions``, ``run.stationary``) extends it: the new runs are
 made, each run folder takes the new lengths, and a finished run that now has less than they
 ask for resumes from its end, bit for bit with a run made that long at once.
+A run that has not started yet may also take another scene (a ladder's higher pressures
+while its first ones run).
 """
 
 from __future__ import annotations
@@ -141,10 +149,12 @@ class Sweep:
     ladder: str | None = None
     #: on a ladder, each run starts from the run this many pressures before it
     ladder_stride: int = 1
+    #: fields set along a varied parameter: (parameter, ((field, one value per its value), ...))
+    along: tuple[tuple[str, tuple[tuple[str, tuple[Any, ...]], ...]], ...] = ()
 
     @classmethod
     def build(cls, template: Scene | str | Path | Mapping[str, Any], vary: Mapping[str, Sequence[Any]], ladder: str | None = None,
-              ladder_stride: int = 1) -> Sweep:
+              ladder_stride: int = 1, along: Mapping[str, Mapping[str, Sequence[Any]]] | None = None) -> Sweep:
         """Validates a template (a Scene, a TOML path or a dict) and the parameters."""
         if isinstance(template, Mapping):
             template = Scene.from_dict(dict(template))
@@ -177,7 +187,24 @@ class Sweep:
                 raise InputError("invalid ladder = \"p\": allowed only at constant pressure (template ensemble.kind = \"pressure\")")
         if isinstance(ladder_stride, bool) or not isinstance(ladder_stride, int) or ladder_stride < 1 or (ladder_stride != 1 and ladder is None):
             raise InputError(f"invalid ladder_stride = {ladder_stride!r}: allowed is an integer >= 1, with ladder = \"p\"")
-        sw = cls(template, tuple(items), ladder, ladder_stride)
+        follow = []
+        if not isinstance(along or {}, Mapping):
+            raise InputError(f"invalid along = {along!r}: allowed is a table [along.PARAMETER] of field = [values]")
+        for key, fields in (along or {}).items():
+            if key not in vary:
+                raise InputError(f"invalid along.{key}: {key!r} is not varied; allowed are {', '.join(vary)}")
+            if not isinstance(fields, Mapping) or not fields:
+                raise InputError(f"invalid along.{key} = {fields!r}: allowed is a table of field = [values]")
+            given = []
+            for field, values in fields.items():
+                n = len(vary[key])
+                if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or len(values) != n:
+                    raise InputError(f"invalid along.{key}.{field} = {values!r}: allowed is a list of {n} values, "
+                                     f"one for each value of {key}")
+                _assign({}, ALIASES.get(str(field), str(field)), None, f"along.{key}.{field}")  # a dotted field
+                given.append((str(field), tuple(values)))
+            follow.append((str(key), tuple(given)))
+        sw = cls(template, tuple(items), ladder, ladder_stride, tuple(follow))
         sw.runs()  # every combination must be a valid scene
         return sw
 
@@ -197,9 +224,9 @@ class Sweep:
     def from_dict(cls, data: Mapping[str, Any], base: str | Path = ".") -> Sweep:
         """The structure of the sweep file: ``scene`` (a path relative to ``base``) or
         ``template`` (the scene inline), and ``vary``."""
-        unknown = set(data) - {"scene", "template", "set", "vary", "ladder", "ladder_stride"}
+        unknown = set(data) - {"scene", "template", "set", "vary", "along", "ladder", "ladder_stride"}
         if unknown:
-            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary, ladder, ladder_stride")
+            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary, along, ladder, ladder_stride")
         if ("scene" in data) == ("template" in data):
             raise InputError("invalid sweep: give exactly one of scene = \"FILE.toml\" and [template]")
         template = Scene.from_dict(data["template"]) if "template" in data else Scene.load(Path(base) / str(data["scene"]))
@@ -214,7 +241,7 @@ class Sweep:
                 template = Scene.from_dict(d)
             except InputError as e:
                 raise InputError(f"invalid sweep set: {e}") from None
-        return cls.build(template, data.get("vary", {}), data.get("ladder"), data.get("ladder_stride", 1))
+        return cls.build(template, data.get("vary", {}), data.get("ladder"), data.get("ladder_stride", 1), data.get("along"))
 
     def runs(self) -> list[Run]:
         """Every combination of the values, in the order of the parameters."""
@@ -222,9 +249,11 @@ class Sweep:
         for combo in itertools.product(*(values for _, values in self.vary)):
             d = self.template.to_dict()
             partition = []
-            for (key, _), value in zip(self.vary, combo):
+            for (key, values), value in zip(self.vary, combo):
                 _assign(d, ALIASES.get(key, key), value, f"vary.{key}")
                 partition.append((partition_name(key), value))
+                for field, along in dict(self.along).get(key, ()):
+                    _assign(d, ALIASES.get(field, field), along[values.index(value)], f"along.{key}.{field}")
             try:
                 scene = Scene.from_dict(d)
             except InputError as e:
@@ -260,25 +289,29 @@ class Sweep:
         """The sweep with its template inline (read back by :meth:`from_dict` to an equal sweep)."""
         vary = "\n".join(f"{json.dumps(k)} = [{', '.join(_toml_value(v) for v in vals)}]" for k, vals in self.vary)
         body = "\n".join("[template." + line[1:] if line.startswith("[") else line for line in self.template.to_toml().splitlines())
+        along = "".join(f"\n[along.{json.dumps(k)}]\n" + "".join(f"{json.dumps(f)} = [{', '.join(_toml_value(v) for v in vals)}]\n" for f, vals in fields)
+                        for k, fields in self.along)
         head = f"ladder = {json.dumps(self.ladder)}\n" if self.ladder else ""
         head += f"ladder_stride = {self.ladder_stride}\n" if self.ladder_stride != 1 else ""
         head += "\n" if head else ""
-        return f"{head}[vary]\n{vary}\n\n{body}\n"
+        return f"{head}[vary]\n{vary}\n{along}\n{body}\n"
 
 
 #: The run fields a sweep may change and keep its runs: how long each one records.
 RUN_LENGTHS = ("strain", "collisions", "stationary")
 
 
-def _grows(old: Sweep, new: Sweep) -> str:
+def _grows(old: Sweep, new: Sweep, out: Path) -> str:
     """Why ``new`` does not extend ``old`` (empty if it does): it must hold every run of
-    ``old``, each with the same scene but for the run lengths, and may add runs."""
+    ``old``, each with the same scene but for the run lengths, and may add runs; a run that
+    has not started (no ``status.json`` in ``out``) may take another scene."""
     runs = {r.path: r for r in new.runs()}
     base = RunSpec()
     for r in old.runs():
         if r.path not in runs:
             return f"its run {r.path} is not in the new one"
-        if _with_lengths(r.scene, base).to_toml() != _with_lengths(runs[r.path].scene, base).to_toml():
+        started = (out / "runs" / r.path / "status.json").is_file()
+        if started and _with_lengths(r.scene, base).to_toml() != _with_lengths(runs[r.path].scene, base).to_toml():
             return f"its run {r.path} has another scene"
     return ""
 
@@ -402,7 +435,7 @@ def sweep(
         if (out / "sweep.toml").is_file():
             old = Sweep.from_dict(tomllib.loads((out / "sweep.toml").read_text()))
             if old.to_toml() != text:
-                why = _grows(old, sw)
+                why = _grows(old, sw, out)
                 if why:
                     raise InputError(
                         f"invalid out = {str(out)!r}: it holds another sweep ({why}); allowed is the same sweep "

@@ -375,6 +375,37 @@ def test_ladder_stride_runs_chains_side_by_side():
         asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0]}, ladder_stride=2)
 
 
+def test_along_sets_a_field_for_each_value_of_a_parameter(tmp_path):
+    """[along.p] gives each pressure its own value of a field (not a product of runs), reads
+    back from the sweep's TOML, and names what is wrong with a bad one. A run that has not
+    started may take another scene; a started one may not."""
+    from asm_rs.sweeps import _grows
+
+    along = {"p": {"accuracy.step": [1e-4, 1e-5], "prepare.equilibration_integrator": ["events", "steps"],
+                   "prepare.equilibration_collisions": [0, 500]}}
+    sw = asm_rs.Sweep.build(TEMPLATE, {"p": [30.0, 1000.0], "seed": [1, 2]}, ladder="p", along=along)
+    got = {r.path: (r.scene.accuracy.step, r.scene.prepare.equilibration_integrator, r.scene.prepare.equilibration_collisions)
+           for r in sw.runs()}
+    assert got == {f"p=30.0/seed={s}": (1e-4, "events", None) for s in (1, 2)} | \
+        {f"p=1000.0/seed={s}": (1e-5, "steps", 500) for s in (1, 2)}
+    again = asm_rs.Sweep.from_dict(tomllib.loads(sw.to_toml()))
+    assert again == sw and [r.scene for r in again.runs()] == [r.scene for r in sw.runs()]
+    for bad, match in [({"n": {"accuracy.step": [1e-4]}}, r"along.n: 'n' is not varied; allowed are p, seed"),
+                       ({"p": {"accuracy.step": [1e-4]}}, r"along.p.accuracy.step = \[0.0001\]: allowed is a list of 2 values"),
+                       ({"p": {"step": [1e-4, 1e-5]}}, r"along.p.step"),
+                       ({"p": {"accuracy.step": [1e-4, -1.0]}}, r"accuracy.step = -1.0")]:
+        with pytest.raises(asm_rs.InputError, match=match):
+            asm_rs.Sweep.build(TEMPLATE, {"p": [30.0, 1000.0], "seed": [1, 2]}, along=bad)
+    # the p = 30 runs started (a status.json), the p = 1000 ones not
+    plain = asm_rs.Sweep.build(TEMPLATE, {"p": [30.0, 1000.0], "seed": [1, 2]}, ladder="p")
+    for s in (1, 2):
+        (tmp_path / "runs" / f"p=30.0/seed={s}").mkdir(parents=True)
+        (tmp_path / "runs" / f"p=30.0/seed={s}" / "status.json").write_text("{}")
+    assert _grows(plain, sw, tmp_path) == ""
+    changed = asm_rs.Sweep.build(TEMPLATE, {"p": [30.0, 1000.0], "seed": [1, 2]}, ladder="p", along={"p": {"accuracy.step": [3e-5, 1e-5]}})
+    assert _grows(plain, changed, tmp_path) == "its run p=30.0/seed=1 has another scene"
+
+
 def test_progress_counts_equilibration_and_run_collisions(tmp_path, capsys):
     from asm_rs.sweeps import _Progress
 
