@@ -546,12 +546,13 @@ class Simulation:
         """The mean overlap of the overlapping pairs (0 when none overlaps)."""
         return self._sim.overlaps()[1]
 
-    def to_exact(self) -> Simulation:
+    def to_exact(self, solver: Solver = "pcg") -> Simulation:
         """Hands the state over to exact events: its touching and overlapping pairs are
         projected onto touching and the exact LCP solved over them; model "hard",
-        integrator "events" and the response at every collision from then on. Returns
-        ``self``."""
-        self._sim.to_exact()
+        integrator "events", the response at every collision and the solver policy
+        ``solver`` from then on (the fixed steps' direct "refactor" would refactorise N at
+        every collision). Returns ``self``."""
+        self._sim.to_exact(solver)
         return self
 
     def rattlers(self) -> npt.NDArray[np.bool_]:

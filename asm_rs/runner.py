@@ -558,9 +558,10 @@ def _prepare(scene: Scene, out: Path, status: Any, progress: bool, resume: bool)
 
 def _hand_over(sim: Simulation, scene: Scene) -> Simulation:
     """From an equilibration by fixed steps (``prepare.equilibration_integrator``) to the
-    scene's exact events: the projection onto touching and the exact LCP."""
+    scene's exact events, with the scene's solver policy: the projection onto touching and
+    the exact LCP."""
     if scene.exact_events and not sim.exact_events:
-        sim.to_exact()
+        sim.to_exact(scene.accuracy.solver or "pcg")
         sim.reset_log()
     return sim.set_observe() if sim.exact_events else sim
 

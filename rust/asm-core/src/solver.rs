@@ -1006,7 +1006,7 @@ impl Factors {
         self.stamp += 1;
         let e = &mut self.entries[j];
         // `pcg` analyses few patterns and keeps each factor long: a nested dissection pays
-        if self.policy == SolverPolicy::Pcg && !e.m.is_analysed() && e.m.order.is_none() {
+        if (self.policy == SolverPolicy::Pcg || (self.policy == SolverPolicy::Reuse && std::env::var("ASM_ND").is_ok())) && !e.m.is_analysed() && e.m.order.is_none() {
             let o = e.m.nested_dissection();
             e.m.set_order(Some(o));
         }

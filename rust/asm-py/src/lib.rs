@@ -104,7 +104,7 @@ trait AnySim: Send + Sync {
     fn set_observe(&mut self, o: Observe) -> asm_core::Result<()>;
     fn model(&self) -> Model;
     fn set_model(&mut self, m: Model) -> asm_core::Result<()>;
-    fn to_exact(&mut self) -> asm_core::Result<()>;
+    fn to_exact(&mut self, solver: SolverPolicy) -> asm_core::Result<()>;
     fn overlaps(&self) -> (f64, f64);
     fn n_events(&self) -> u64;
     fn n_collisions(&self) -> u64;
@@ -208,8 +208,8 @@ where
     fn set_model(&mut self, m: Model) -> asm_core::Result<()> {
         Simulation::set_model(self, m)
     }
-    fn to_exact(&mut self) -> asm_core::Result<()> {
-        Simulation::to_exact(self)
+    fn to_exact(&mut self, solver: SolverPolicy) -> asm_core::Result<()> {
+        Simulation::to_exact(self, solver)
     }
     fn overlaps(&self) -> (f64, f64) {
         Simulation::overlaps(self)
@@ -701,10 +701,14 @@ impl PySimulation {
     fn overlaps(&self) -> (f64, f64) {
         self.inner.overlaps()
     }
-    /// The hand-over to exact hard contacts: a projection onto touching and the exact LCP.
-    fn to_exact(&mut self, py: Python<'_>) -> PyResult<()> {
+    /// The hand-over to exact hard contacts: a projection onto touching and the exact LCP;
+    /// the solves with the policy `solver` from then on.
+    #[pyo3(signature = (solver = "pcg"))]
+    fn to_exact(&mut self, py: Python<'_>, solver: &str) -> PyResult<()> {
+        let policy = SolverPolicy::from_name(solver)
+            .ok_or_else(|| to_pyerr(py, AsmError::invalid("solver", format!("{solver:?}"), SOLVERS)))?;
         let inner = &mut self.inner;
-        py.detach(|| inner.to_exact()).map_err(|e| to_pyerr(py, e))
+        py.detach(|| inner.to_exact(policy)).map_err(|e| to_pyerr(py, e))
     }
     fn observe(&self) -> (u64, u64, u64) {
         let o = self.inner.observe();

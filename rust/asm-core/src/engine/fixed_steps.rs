@@ -263,10 +263,17 @@ where
     }
 
     /// The hand-over to exact events (hard contacts, integrator `"events"`, the response at
-    /// every collision): see `onto_touching`. An exact ASM state from then on.
-    pub fn to_exact(&mut self) -> Result<()> {
+    /// every collision) with the solver policy `solver` (a fixed step's direct policy would
+    /// make every collision refactorise): see `onto_touching`. An exact ASM state from then on.
+    pub fn to_exact(&mut self, solver: SolverPolicy) -> Result<()> {
         self.model = Model::Hard;
         self.acc.integrator = Integrator::Events;
+        if solver != self.acc.solver {
+            let counts = self.lin.counts;
+            self.lin = Factors::new(solver);
+            self.lin.counts = counts;
+            self.acc.solver = solver;
+        }
         self.observe = Observe::default();
         self.self_stress = None;
         self.onto_touching()
