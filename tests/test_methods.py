@@ -274,12 +274,12 @@ def test_equilibration_by_steps_hands_over_to_exact_events(tmp_path: object) -> 
     assert len(coll) > 0 and coll["omega_c"].is_finite().all()
     ts = pl.read_parquet(out / "timeseries")
     assert (ts["max_overlap"] < 1e-12).all() and (ts["max_contact_gap"] < 1e-12).all()
-    # the exact events solve with the scene's policy (unset: pcg), not the steps' refactor
+    # the exact events solve with the scene's policy (unset: pcg), not the steps' reuse
     from asm_rs.runner import _load_checkpoint
     sim, _ = _load_checkpoint(out)
     assert sim.accuracy["solver"] == "pcg" and sim.accuracy["integrator"] == "events"
     steps = asm_rs.Simulation.from_state([[0.0, 0.0], [1.0, 0.0]], [0.5, 0.5], 8.0, integrator="steps")
-    assert steps.accuracy["solver"] == "refactor"
-    assert steps.to_exact("reuse").accuracy["solver"] == "reuse" and steps.to_exact().accuracy["solver"] == "pcg"
+    assert steps.accuracy["solver"] == "reuse"
+    assert steps.to_exact("refactor").accuracy["solver"] == "refactor" and steps.to_exact().accuracy["solver"] == "pcg"
     with pytest.raises(asm_rs.InputError, match='invalid solver = "lu": allowed is "refactor", "reuse" or "pcg"'):
         steps.to_exact("lu")  # type: ignore[arg-type]

@@ -528,7 +528,7 @@ where
             forces: Vec::new(),
             kappa: 0.0,
             vna: vec![Vect::<D>::zeros(); n],
-            lin: Factors::new(accuracy.solver),
+            lin: Factors::new(accuracy.solver, accuracy.integrator == Integrator::Steps),
             epoch: 0,
             approach: None,
             floor_steps: 0,

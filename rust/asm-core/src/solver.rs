@@ -916,6 +916,10 @@ const CACHE: usize = 4;
 /// how to solve with them.
 pub struct Factors {
     policy: SolverPolicy,
+    /// Whether a pattern is ordered by METIS's nested dissection when first analysed, not by
+    /// AMD: with `pcg`, which keeps each factor long, and with `reuse` under fixed steps, which
+    /// factorise each step's pattern about six times (3D N = 2000: a step 1.3–1.6× faster).
+    dissect: bool,
     entries: Vec<Entry>,
     stamp: u64,
     /// Work since the last factorisation, in flops of PCG iterations: the factorisation
@@ -930,9 +934,10 @@ pub struct Factors {
 }
 
 impl Factors {
-    /// No patterns yet.
-    pub fn new(policy: SolverPolicy) -> Self {
-        Factors { policy, entries: Vec::new(), stamp: 0, since_flops: 0.0, since_solves: 0, border: None, counts: SolveCounts::default() }
+    /// No patterns yet, for exact events or (`steps`) fixed steps.
+    pub fn new(policy: SolverPolicy, steps: bool) -> Self {
+        let dissect = policy == SolverPolicy::Pcg || (steps && policy == SolverPolicy::Reuse);
+        Factors { policy, dissect, entries: Vec::new(), stamp: 0, since_flops: 0.0, since_solves: 0, border: None, counts: SolveCounts::default() }
     }
 
     /// The policy.
@@ -1005,8 +1010,8 @@ impl Factors {
     fn factorize(&mut self, j: usize) {
         self.stamp += 1;
         let e = &mut self.entries[j];
-        // `pcg` analyses few patterns and keeps each factor long: a nested dissection pays
-        if (self.policy == SolverPolicy::Pcg || (self.policy == SolverPolicy::Reuse && std::env::var("ASM_ND").is_ok())) && !e.m.is_analysed() && e.m.order.is_none() {
+        // a pattern factorised many times: a nested dissection pays
+        if self.dissect && !e.m.is_analysed() && e.m.order.is_none() {
             let o = e.m.nested_dissection();
             e.m.set_order(Some(o));
         }

@@ -116,7 +116,7 @@ where
         // of closing, then any other that the solution on the set would close, until none
         // would; the solution is then the whole LCP's (f = 0 and a closing rate ≥ 0 outside).
         // Its factors are of the set's pattern, near the contacts', not of the neighbour list's,
-        // twice as many pairs (3D N = 2000 at p = 100: 5.7 of 10.8 thousand; a step 7–8× faster,
+        // twice as many pairs (3D N = 2000 at p = 100: 5.7 of 10.8 thousand; a step 7.3× faster,
         // docs/accuracy.md).
         let vtol = self.velocity_tol();
         let n = self.vna.len().max(1) as f64;
@@ -268,12 +268,10 @@ where
     pub fn to_exact(&mut self, solver: SolverPolicy) -> Result<()> {
         self.model = Model::Hard;
         self.acc.integrator = Integrator::Events;
-        if solver != self.acc.solver {
-            let counts = self.lin.counts;
-            self.lin = Factors::new(solver);
-            self.lin.counts = counts;
-            self.acc.solver = solver;
-        }
+        let counts = self.lin.counts;
+        self.lin = Factors::new(solver, false);
+        self.lin.counts = counts;
+        self.acc.solver = solver;
         self.observe = Observe::default();
         self.self_stress = None;
         self.onto_touching()
