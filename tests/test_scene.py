@@ -118,7 +118,7 @@ def test_accuracy_presets_and_solver():
     # an unset solver is chosen by the integrator ("pcg" for events, as the preset says)
     assert S.AccuracySpec() == S.AccuracySpec(**{**asm_rs.accuracy_preset("balanced"), "solver": None})
     steps = asm_rs.Simulation.from_state([[0.0, 0.0], [3.0, 0.0]], [0.5, 0.5], 8.0, integrator="steps")
-    assert steps.accuracy["solver"] == "refactor"
+    assert steps.accuracy["solver"] == "reuse"  # fixed steps: each step's pattern analysed once
     sim = asm_rs.Simulation.from_state([[0.0, 0.0], [3.0, 0.0]], [0.5, 0.5], 8.0, accuracy="exact", solver="reuse")
     assert sim.accuracy["solver"] == "reuse" and sim.accuracy["event_tol"] == 1e-12
     with pytest.raises(asm_rs.InputError, match="solver"):
