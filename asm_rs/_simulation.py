@@ -54,7 +54,7 @@ def _accuracy(accuracy: Accuracy | Preset | None, solver: Solver | None,
     if acc.get("integrator") == "steps" and "solver" not in acc:
         # a fixed step changes many contacts at once: a stale factor preconditions badly
         # (2D N = 4096, dγ = 1e-4: 1.93 s a step with "pcg", 0.11 s with "refactor"); "reuse"
-        # keeps each step's analysis, ordered by nested dissection (3D N = 2000: 1.3-1.6x
+        # keeps each step's analysis, ordered by nested dissection (3D N = 2000: 1.4-1.7x
         # "refactor")
         acc["solver"] = "reuse"
     return acc

@@ -918,7 +918,7 @@ pub struct Factors {
     policy: SolverPolicy,
     /// Whether a pattern is ordered by METIS's nested dissection when first analysed, not by
     /// AMD: with `pcg`, which keeps each factor long, and with `reuse` under fixed steps, which
-    /// factorise each step's pattern about six times (3D N = 2000: a step 1.3–1.6× faster).
+    /// factorise each step's pattern about six times (3D N = 2000: a step 1.4–1.7× faster).
     dissect: bool,
     entries: Vec<Entry>,
     stamp: u64,
