@@ -330,10 +330,10 @@ def presets(args: argparse.Namespace) -> None:
     (args.out / "presets_3d_n2000.md").write_text("\n".join(lines) + "\n")
 
 
-def handover_run(job: tuple[int, str, int, int, float, float, float]) -> dict:
-    seed, how, dim, n, p, equilibration, strain = job
+def handover_run(job: tuple[int, str, int, int, float, float, float, float]) -> dict:
+    seed, how, dim, n, p, equilibration, strain, step = job
     t0 = time.perf_counter()
-    kw = dict(integrator="steps", accuracy=dict(step=1e-4)) if how == "steps" else {}
+    kw = dict(integrator="steps", accuracy=dict(step=step)) if how == "steps" else {}
     sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=p, seed=seed, equilibration_strain=equilibration,
                                     max_compression_rate=1.0, **kw)
     if how == "steps":
@@ -356,9 +356,9 @@ def handover_run(job: tuple[int, str, int, int, float, float, float]) -> dict:
 
 def handover(args: argparse.Namespace) -> None:
     p, n = args.pressure, args.n
-    jobs = [(s, how, args.dim, n, p, args.equilibration, args.strain) for s in args.seeds for how in ("events", "steps")]
+    jobs = [(s, how, args.dim, n, p, args.equilibration, args.strain, args.step) for s in args.seeds for how in ("events", "steps")]
     print(f"handover: {args.dim}D N={n} p={p:g}, equilibration {args.equilibration} strain by exact events or by steps "
-          f"dγ = 1e-4 then the hand-over; {args.strain} strain of exact events after; seeds {args.seeds}", flush=True)
+          f"dγ = {args.step:g} then the hand-over; {args.strain} strain of exact events after; seeds {args.seeds}", flush=True)
     with ProcessPoolExecutor(args.jobs) as pool:
         res = list(pool.map(handover_run, jobs))
     keys = [*OBSERVABLES, "f_coll", "omega_c"]
@@ -389,7 +389,7 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", default=None, help="settings whose names contain one of these")
     ap.add_argument("--scaling", action="store_true")
     ap.add_argument("--sizes", type=int, nargs="*", default=[256, 1024, 4096, 16384])
-    ap.add_argument("--step", type=float, default=1e-4, help="--scaling: the steps' dγ")
+    ap.add_argument("--step", type=float, default=1e-4, help="--scaling and --handover: the steps' dγ")
     ap.add_argument("--stiffness", type=float, default=1e7, help="--scaling: the soft model's k")
     ap.add_argument("--handover", action="store_true")
     ap.add_argument("--presets", action="store_true")
