@@ -51,12 +51,6 @@ def _accuracy(accuracy: Accuracy | Preset | None, solver: Solver | None,
         acc["solver"] = solver
     if integrator is not None:
         acc["integrator"] = integrator
-    if acc.get("integrator") == "steps" and "solver" not in acc:
-        # a fixed step changes many contacts at once: a stale factor preconditions badly
-        # (2D N = 4096, dγ = 1e-4: 1.93 s a step with "pcg", 0.11 s with "refactor"); "reuse"
-        # keeps each step's analysis, ordered by nested dissection (3D N = 2000: 1.4-1.7x
-        # "refactor")
-        acc["solver"] = "reuse"
     return acc
 
 
@@ -159,7 +153,7 @@ class Simulation:
         ``ensemble="pressure"`` needs ``pressure`` (the target p*). ``accuracy`` is a
         dict of knobs or a preset name (:func:`accuracy_preset`). ``solver`` (or
         ``accuracy["solver"]``) picks how the solves with N are done: ``"pcg"`` (default),
-        ``"reuse"`` (the default with ``integrator="steps"``) or ``"refactor"``; see docs/algorithm.md.
+        ``"reuse"`` or ``"refactor"``; see docs/algorithm.md.
 
         ``integrator="steps"`` (or ``accuracy["integrator"]``) integrates by fixed strain
         steps ``accuracy["step"]`` of hard contacts, one LCP a step, instead of exact events;
@@ -552,8 +546,8 @@ class Simulation:
         """Hands the state over to exact events: its touching and overlapping pairs are
         projected onto touching and the exact LCP solved over them; model "hard",
         integrator "events", the response at every collision and the solver policy
-        ``solver`` from then on (the fixed steps' direct "reuse" would refactorise N at
-        every collision). Returns ``self``."""
+        ``solver`` from then on (a direct "reuse" or "refactor" of the steps would
+        refactorise N at every collision). Returns ``self``."""
         self._sim.to_exact(solver)
         return self
 

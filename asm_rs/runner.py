@@ -755,7 +755,7 @@ def _start_from(scene: Scene, src: Path) -> tuple[Simulation, _Preparation]:
     if scene.prepare.equilibration_integrator == "steps":  # as from random: _hand_over ends it
         acc["integrator"] = "steps"
     state["accuracy"] = [acc[k] for k in ("max_step", "max_displacement", "event_tol", "force_tol", "projection_tol", "skin", "solver_tol", "trajectory_tol", "step")]
-    state["solver"] = acc["solver"] or ("reuse" if acc["integrator"] == "steps" else "pcg")
+    state["solver"] = acc["solver"] or "pcg"
     state["integrator"] = acc["integrator"]
     sim = Simulation.restore(state)
     sim.set_observe(response_every=0)

@@ -208,7 +208,7 @@ class AccuracySpec:
     projection_tol: float = 1e-13
     skin: float = 0.3
     solver_tol: float = 1e-14
-    #: how the solves with N are done; unset: "pcg" for exact events, "reuse" for steps
+    #: how the solves with N are done; unset: "pcg"
     solver: Literal["refactor", "reuse", "pcg"] | None = None
     #: exact events, or fixed strain steps of hard contacts (one LCP each)
     integrator: Literal["events", "steps"] = "events"

@@ -5,6 +5,7 @@ fixed strain steps of hard contacts, and soft contacts, from one prepared state.
     python examples/front.py --scaling [--sizes 256 1024 4096 16384]
     python examples/front.py --handover [--n 256] [--seeds 1 2 3 4]
     python examples/front.py --presets
+    python examples/front.py --step-solvers
 
 The front: every setting starts from the recorded state (`rust/asm-core/benches/states/`,
 prepared and recorded if missing), shears 2/p of transient, then the measured window. It
@@ -26,6 +27,11 @@ and the seed's N = 2000, whether fixed steps make a cheaper equilibration there.
 `--presets`: the exact engine's `balanced` (the default) and `fast` presets on the recorded
 3D N = 2000 states at p = 100 and 1000, in turn, twice: collisions per second and the work
 per collision (solve pairs, numeric factorisations, steps) over 0.04/p strain after 0.01/p.
+
+`--step-solvers`: fixed steps with the `reuse` and `pcg` solver policies on the recorded
+states (2D N = 1024 and 4096, p = 100; 3D N = 256 and 2000, p = 100 and 1000; dγ = 1e-2/p),
+in turn, twice: the time and the numeric factorisations, solve pairs and CG iterations a
+step, and φ at the end (the same trajectory).
 
 `--handover`: prepared from random, equilibrated by exact events, or by fixed steps and then
 handed over to exact events (`prepare.equilibration_integrator = "steps"`), the same strain,
@@ -306,6 +312,31 @@ def state_3d_n2000(p: float) -> dict:
     return state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")
 
 
+def step_solvers(args: argparse.Namespace) -> None:
+    """Fixed steps by `reuse` and by `pcg` (CG on a factor of the same step's positions only)."""
+    cases = [("2D", 1024, 100.0, lambda: state(2, 1024, 100.0)), ("2D", 4096, 100.0, lambda: tile(state(2, 1024, 100.0), 2)),
+             ("3D", 256, 100.0, lambda: state(3, 256, 100.0)), ("3D", 256, 1000.0, lambda: state(3, 256, 1000.0)),
+             ("3D", 2000, 100.0, lambda: state_3d_n2000(100.0)), ("3D", 2000, 1000.0, lambda: state_3d_n2000(1000.0))]
+    lines = ["| state | p | dγ | solver | ms / step | numeric | solve pairs | CG iterations | φ after |",
+             "|---|---:|---:|---|---:|---:|---:|---:|---:|"]
+    for dim, n, p, load in cases:
+        st, h = load(), 1e-2 / p
+        steps = 20 if n >= 2000 else 40
+        for _ in range(2):  # in turn, twice: the machine's speed drifts
+            for solver in ("reuse", "pcg"):
+                sim = simulation(st, p, dict(integrator="steps", accuracy=dict(step=h, solver=solver)))
+                sim.run(3 * h)
+                s0, t0 = sim.stats(), time.perf_counter()
+                sim.run(steps * h)
+                dt, s1 = time.perf_counter() - t0, sim.stats()
+                per = {k: (s1[k] - s0[k]) / steps for k in ("numeric_factorizations", "solves", "pcg_iterations")}
+                lines.append(f"| {dim} N = {n} | {p:g} | {h:g} | {solver} | {1e3 * dt / steps:.1f} | {per['numeric_factorizations']:.2f} | "
+                             f"{per['solves']:.1f} | {per['pcg_iterations']:.2f} | {sim.packing_fraction:.8f} |")
+                print(lines[-1], flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "step_solvers.md").write_text("\n".join(lines) + "\n")
+
+
 def presets(args: argparse.Namespace) -> None:
     """Collisions per second and work per collision of the exact engine's presets, 3D N = 2000."""
     lines = ["| p | preset | collisions | s | collisions/s | solve pairs | numeric | steps | time per collision [solve pairs] |",
@@ -393,6 +424,7 @@ def main() -> None:
     ap.add_argument("--stiffness", type=float, default=1e7, help="--scaling: the soft model's k")
     ap.add_argument("--handover", action="store_true")
     ap.add_argument("--presets", action="store_true")
+    ap.add_argument("--step-solvers", action="store_true")
     ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3, 4])
     ap.add_argument("--equilibration", type=float, default=0.3)
     ap.add_argument("--out", type=Path, default=Path("docs/front"))
@@ -401,6 +433,8 @@ def main() -> None:
         scaling(args)
     elif args.presets:
         presets(args)
+    elif args.step_solvers:
+        step_solvers(args)
     elif args.handover:
         args.n, args.strain = args.n or 256, args.strain or 0.3
         handover(args)

@@ -123,8 +123,9 @@ def pairs_within(pos: np.ndarray, radii: np.ndarray, L: float, off: float, cut: 
     return i[keep], k[keep], d[keep]
 
 
+@pytest.mark.parametrize("solver", ["pcg", "reuse"])
 @pytest.mark.parametrize("ensemble", ["volume", "pressure"])
-def test_each_fixed_step_solves_its_lcp(dense: dict[str, object], ensemble: str) -> None:
+def test_each_fixed_step_solves_its_lcp(dense: dict[str, object], ensemble: str, solver: str) -> None:
     """Over one step dγ from a dense state, recomputed here with numpy from the positions
     before it: f ≥ 0; every pair's linearised end-of-step gap h + dγ (S V) is ≥ 0, and 0
     where f > 0; the particles moved by dγ (V^f + Sᵀf); power balance with the step's gap
@@ -134,7 +135,8 @@ def test_each_fixed_step_solves_its_lcp(dense: dict[str, object], ensemble: str)
         st.pop("pressure")
     st["ensemble"] = ensemble
     h = 1e-4
-    sim = asm_rs.Simulation.from_state(**st, integrator="steps", accuracy={"step": h})
+    # pcg: CG on the last factor of the step's positions, bordered; reuse: a factor a solve
+    sim = asm_rs.Simulation.from_state(**st, integrator="steps", accuracy={"step": h, "solver": solver})
     sim.run(0.003)  # some steps in: a warm start that is not the exact state
     for _ in range(5):
         x0, L0, off0 = sim.positions.copy(), sim.box_length, sim.lees_edwards_offset
@@ -274,11 +276,11 @@ def test_equilibration_by_steps_hands_over_to_exact_events(tmp_path: object) -> 
     assert len(coll) > 0 and coll["omega_c"].is_finite().all()
     ts = pl.read_parquet(out / "timeseries")
     assert (ts["max_overlap"] < 1e-12).all() and (ts["max_contact_gap"] < 1e-12).all()
-    # the exact events solve with the scene's policy (unset: pcg), not the steps' reuse
+    # the exact events solve with the scene's policy (unset: pcg), not with a direct one of the steps
     from asm_rs.runner import _load_checkpoint
     sim, _ = _load_checkpoint(out)
     assert sim.accuracy["solver"] == "pcg" and sim.accuracy["integrator"] == "events"
-    steps = asm_rs.Simulation.from_state([[0.0, 0.0], [1.0, 0.0]], [0.5, 0.5], 8.0, integrator="steps")
+    steps = asm_rs.Simulation.from_state([[0.0, 0.0], [1.0, 0.0]], [0.5, 0.5], 8.0, integrator="steps", solver="reuse")
     assert steps.accuracy["solver"] == "reuse"
     assert steps.to_exact("refactor").accuracy["solver"] == "refactor" and steps.to_exact().accuracy["solver"] == "pcg"
     with pytest.raises(asm_rs.InputError, match='invalid solver = "lu": allowed is "refactor", "reuse" or "pcg"'):

@@ -115,10 +115,10 @@ def test_accuracy_presets_and_solver():
     assert fast == S.AccuracySpec(**asm_rs.accuracy_preset("fast"))
     assert fast.event_tol > S.AccuracySpec().event_tol
     assert S.Scene.from_toml('[accuracy]\nsolver = "refactor"\n').accuracy.solver == "refactor"
-    # an unset solver is chosen by the integrator ("pcg" for events, as the preset says)
+    # an unset solver is "pcg", as the preset says, for exact events and fixed steps alike
     assert S.AccuracySpec() == S.AccuracySpec(**{**asm_rs.accuracy_preset("balanced"), "solver": None})
     steps = asm_rs.Simulation.from_state([[0.0, 0.0], [3.0, 0.0]], [0.5, 0.5], 8.0, integrator="steps")
-    assert steps.accuracy["solver"] == "reuse"  # fixed steps: each step's pattern analysed once
+    assert steps.accuracy["solver"] == "pcg"
     sim = asm_rs.Simulation.from_state([[0.0, 0.0], [3.0, 0.0]], [0.5, 0.5], 8.0, accuracy="exact", solver="reuse")
     assert sim.accuracy["solver"] == "reuse" and sim.accuracy["event_tol"] == 1e-12
     with pytest.raises(asm_rs.InputError, match="solver"):

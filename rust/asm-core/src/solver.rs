@@ -17,7 +17,7 @@ use faer::sparse::linalg::cholesky::{
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
 mod border;
 
-use border::{dense_cholesky_solve, Border};
+use border::{dense_cholesky_solve, Border, BORDER_MAX};
 use faer::perm::PermRef;
 use faer::{Conj, MatMut, Par, Side, Spec};
 
@@ -886,8 +886,10 @@ struct Entry {
     /// Epoch of the positions and mask the values were assembled at.
     epoch: u64,
     mask: Vec<bool>,
-    /// Order of the last factorisation (the most recent factor preconditions PCG).
+    /// Order of the last factorisation (the most recent factor preconditions PCG), and the
+    /// epoch of the positions it was computed at.
     stamp: u64,
+    factor_epoch: u64,
     /// The last $(N + \rho I)^{-1} r$ computed on this pattern (empty: none yet), and whether
     /// it is of the current values.
     w: Vec<f64>,
@@ -917,9 +919,12 @@ const CACHE: usize = 4;
 pub struct Factors {
     policy: SolverPolicy,
     /// Whether a pattern is ordered by METIS's nested dissection when first analysed, not by
-    /// AMD: with `pcg`, which keeps each factor long, and with `reuse` under fixed steps, which
-    /// factorise each step's pattern about six times (3D N = 2000: a step 1.4–1.7× faster).
+    /// AMD: with `pcg`, which keeps each factor long, and under fixed steps, which factorise
+    /// each step's pattern several times (3D N = 2000: a step 1.4–1.7× faster by `reuse`).
     dissect: bool,
+    /// Fixed steps: `Pcg` iterates only with a factor of the same positions that its border
+    /// makes exact (see [`Factors::iterates`]).
+    steps: bool,
     entries: Vec<Entry>,
     stamp: u64,
     /// Work since the last factorisation, in flops of PCG iterations: the factorisation
@@ -937,7 +942,7 @@ impl Factors {
     /// No patterns yet, for exact events or (`steps`) fixed steps.
     pub fn new(policy: SolverPolicy, steps: bool) -> Self {
         let dissect = policy == SolverPolicy::Pcg || (steps && policy == SolverPolicy::Reuse);
-        Factors { policy, dissect, entries: Vec::new(), stamp: 0, since_flops: 0.0, since_solves: 0, border: None, counts: SolveCounts::default() }
+        Factors { policy, dissect, steps, entries: Vec::new(), stamp: 0, since_flops: 0.0, since_solves: 0, border: None, counts: SolveCounts::default() }
     }
 
     /// The policy.
@@ -990,7 +995,7 @@ impl Factors {
             // the border stays: its solves are of the latest factor, which stays, and the next
             // border on that factor starts from them
         }
-        self.entries.push(Entry { m, epoch, mask, stamp: 0, w: Vec::new(), w_current: false, pr: Vec::new(), pr_stamp: 0, appended: 0 });
+        self.entries.push(Entry { m, epoch, mask, stamp: 0, factor_epoch: u64::MAX, w: Vec::new(), w_current: false, pr: Vec::new(), pr_stamp: 0, appended: 0 });
         self.entries.len() - 1
     }
 
@@ -1018,6 +1023,7 @@ impl Factors {
         self.counts.symbolic += e.m.factorize() as u64;
         self.counts.numeric += 1;
         e.stamp = self.stamp;
+        e.factor_epoch = e.epoch;
         self.since_flops = e.m.factor_cost();
         self.since_solves = 0;
     }
@@ -1025,6 +1031,30 @@ impl Factors {
     /// The entry whose factor is the most recent.
     fn latest(&self) -> Option<usize> {
         (0..self.entries.len()).filter(|&k| self.entries[k].m.factor_mask.is_some()).max_by_key(|&k| self.entries[k].stamp)
+    }
+
+    /// Whether `Pcg` iterates on matrix `j` (not factorised) with the latest factor. Under fixed
+    /// steps only when that factor is of the same positions and at most [`BORDER_MAX`]
+    /// contacts differ: the bordered factor is then exact and CG ends in an iteration or two
+    /// (the rounds of one step's LCP), where a factor of the last step's positions took tens
+    /// an LCP solve.
+    fn iterates(&self, j: usize) -> bool {
+        let Some(k) = self.latest().filter(|_| self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored()) else {
+            return false;
+        };
+        if !self.steps {
+            return true;
+        }
+        let (a, p) = (&self.entries[j], &self.entries[k]);
+        if p.factor_epoch != a.epoch {
+            return false;
+        }
+        let pmask = p.m.factor_mask.as_deref().unwrap_or(&[]);
+        let map = if j == k { (0..a.m.dim()).collect() } else { index_map(a.m.pairs(), p.m.pairs()) };
+        let active = (0..a.m.dim()).filter(|&c| a.m.active[c]);
+        let covered = active.clone().filter(|&c| map[c] != usize::MAX && pmask[map[c]]).count();
+        let changed = (active.count() - covered) + (pmask.iter().filter(|&&x| x).count() - covered);
+        changed <= BORDER_MAX
     }
 
     /// Solves $(N + \rho I) x = b$ in place for matrix `j` (b zero on masked contacts), to
@@ -1035,7 +1065,7 @@ impl Factors {
 
     /// [`Factors::solve`], iterating from the guess `x0` when the policy iterates.
     pub fn solve_from(&mut self, j: usize, b: &mut [f64], x0: Option<&[f64]>, tol: Tol) {
-        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
+        if self.iterates(j) {
             let before = self.counts;
             if let Some(it) = self.pcg_latest(j, b, x0, tol) {
                 self.restart_rule(j, before, &[it], 0);
@@ -1071,9 +1101,9 @@ impl Factors {
     /// lacks masked) and the rest is bordered: no symbolic analysis, and the return is true.
     /// Otherwise `j` is factorised, analysed if it must be with the latest factor's order
     /// inherited (new contacts at its end: no ordering, only the elimination tree) or a fresh
-    /// nested dissection.
+    /// nested dissection. Fixed steps factorise each pattern itself (analysed once a step).
     fn refresh(&mut self, j: usize) -> bool {
-        let base = self.latest().filter(|&k| k != j && !self.entries[j].m.is_analysed() && self.entries[k].m.is_analysed());
+        let base = self.latest().filter(|&k| !self.steps && k != j && !self.entries[j].m.is_analysed() && self.entries[k].m.is_analysed());
         if let Some(k) = base {
             let (a, p) = (&self.entries[j].m, &self.entries[k].m);
             let map = index_map(p.pairs(), a.pairs());
@@ -1212,7 +1242,7 @@ impl Factors {
         let mut w = r.to_vec();
         let last = std::mem::take(&mut self.entries[j].w);
         let x0 = (last.len() == r.len()).then_some(&last[..]);
-        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
+        if self.iterates(j) {
             let before = self.counts;
             let its = self.pcg_latest_columns(j, &mut [&mut *b, &mut w], &[None, x0], tol);
             if let [Some(ib), Some(iw)] = its[..] {
@@ -1244,7 +1274,7 @@ impl Factors {
     /// [`Factors::solve`] and without a solve for $(N + \rho I)^{-1} r$; a direct factor solves for both columns,
     /// $x = u - \theta w$ with $\theta = (r^\top u - s)/(r^\top w)$.
     pub fn solve_constrained(&mut self, j: usize, b: &mut [f64], r: &[f64], s: f64, x0: Option<&[f64]>, tol: Tol) -> f64 {
-        if self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored() && self.latest().is_some() {
+        if self.iterates(j) {
             let before = self.counts;
             if let Some((it, own, theta)) = self.pcg_latest_constrained(j, b, r, s, x0, tol) {
                 // the pass for P⁻¹r, if made, is this solve's, not the border's set-up
@@ -1374,6 +1404,54 @@ mod tests {
         for (r, &c) in act.iter().enumerate() {
             let y: f64 = act.iter().enumerate().map(|(k, &c2)| (dense[r][k] + if r == k { 1e-12 } else { 0.0 }) * b[c2]).sum();
             assert!((y - b0[c]).abs() < 1e-10 * b0[c].abs(), "row {c}: {y} vs {}", b0[c]);
+        }
+    }
+
+    #[test]
+    fn steps_iterate_only_on_a_factor_of_the_same_positions() {
+        // the ring of `stale_ring`: within one step's positions, a mask with two contacts
+        // opened iterates on the bordered factor (exact: no new factorisation, the direct
+        // solution); at the next step's positions fixed steps factorise, exact events iterate
+        // first (their restart rule may then refactorise)
+        let pairs: Vec<(u32, u32)> = (0..31u32).flat_map(|i| [(i, (i + 1) % 31), (i, (i + 5) % 31)]).filter(|&(i, k)| k == (i + 1) % 31 || i % 2 == 0).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+        let m = pairs.len();
+        let normals_at = |phase: f64| -> Vec<f64> { (0..m).flat_map(|c| { let t = 0.7 * c as f64 + phase * (c as f64).sin(); [t.cos(), t.sin()] }).collect() };
+        let all = vec![true; m];
+        let mut opened = all.clone();
+        opened[3] = false;
+        opened[10] = false;
+        let rhs = |mask: &[bool]| -> Vec<f64> { (0..m).map(|c| if mask[c] { 1.0 + (c as f64).cos() } else { 0.0 }).collect() };
+        let direct = |normals: &[f64], mask: &[bool]| -> Vec<f64> {
+            let mut n = NMatrix::new(&pairs, 31);
+            n.factor(normals, 2, mask, 1e-12);
+            let mut x = rhs(mask);
+            n.solve_in_place(&mut x);
+            x
+        };
+        for steps in [true, false] {
+            let mut lin = Factors::new(SolverPolicy::Pcg, steps);
+            let (n0, n1) = (normals_at(0.0), normals_at(0.05));
+            let j = lin.matrix(&pairs, &all, &n0, 2, 1, 1e-12, 31);
+            lin.solve(j, &mut rhs(&all), Tol::REL);
+            assert_eq!(lin.counts.numeric, 1);
+            let j = lin.matrix(&pairs, &opened, &n0, 2, 1, 1e-12, 31);
+            let mut x = rhs(&opened);
+            lin.solve(j, &mut x, Tol::REL);
+            assert_eq!(lin.counts.numeric, 1, "steps {steps}: a factor of the same positions, two contacts opened");
+            assert!(lin.counts.pcg_iterations >= 1 && lin.counts.pcg_iterations <= 2, "{:?}", lin.counts);
+            let want = direct(&n0, &opened);
+            assert!(x.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-10 * b.abs().max(1.0)));
+            let j = lin.matrix(&pairs, &all, &n1, 2, 2, 1e-12, 31);
+            let mut x = rhs(&all);
+            let before = lin.counts;
+            lin.solve(j, &mut x, Tol::REL);
+            let iterated = lin.counts.pcg_iterations > before.pcg_iterations;
+            assert_eq!(iterated, !steps, "steps {steps}: CG on the last positions' factor");
+            if steps {
+                assert_eq!(lin.counts.numeric, 2);
+            }
+            let want = direct(&n1, &all);
+            assert!(x.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-9 * b.abs().max(1.0)));
         }
     }
 

@@ -7,7 +7,7 @@ use super::{NMatrix, SolveCounts};
 
 /// Contacts beyond which a factor is not bordered (see [`Border`]): each costs one solve to
 /// set up and a dot product per application.
-const BORDER_MAX: usize = 24;
+pub(super) const BORDER_MAX: usize = 24;
 /// Largest $\langle t|F^{-1}|t\rangle$ of a removed contact, and largest ratio of a new
 /// contact's diagonal to its Schur pivot, for which the factor is bordered: beyond, the
 /// correction is near a state of self-stress and would carry its 1/ρ round-off.
