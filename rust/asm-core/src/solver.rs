@@ -866,6 +866,36 @@ fn inherit_order(order: &[usize], other: &[(u32, u32)], pairs: &[(u32, u32)]) ->
     out
 }
 
+/// [`inherit_order`], but each new contact comes right after the last shared contact that
+/// touches one of its particles (its neighbours in the graph of N), not at the end: it is
+/// eliminated after them, as a separator would be, and fills only their ancestors' columns.
+fn inherit_order_near(order: &[usize], other: &[(u32, u32)], pairs: &[(u32, u32)]) -> Vec<usize> {
+    let to_new = index_map(other, pairs);
+    let kept: Vec<usize> = order.iter().map(|&t| to_new[t]).filter(|&c| c != usize::MAX).collect();
+    let np = pairs.iter().map(|&(i, k)| i.max(k) as usize + 1).max().unwrap_or(0);
+    // after[i]: one past the position of the last kept contact of particle i
+    let mut after = vec![0usize; np];
+    let mut seen = vec![false; pairs.len()];
+    for (pos, &c) in kept.iter().enumerate() {
+        seen[c] = true;
+        let (i, k) = pairs[c];
+        after[i as usize] = pos + 1;
+        after[k as usize] = pos + 1;
+    }
+    let mut slots: Vec<Vec<usize>> = vec![Vec::new(); kept.len() + 1];
+    for c in (0..pairs.len()).filter(|&c| !seen[c]) {
+        let (i, k) = pairs[c];
+        slots[after[i as usize].max(after[k as usize])].push(c);
+    }
+    let mut out = Vec::with_capacity(pairs.len());
+    for (s, &c) in kept.iter().enumerate() {
+        out.extend_from_slice(&slots[s]);
+        out.push(c);
+    }
+    out.extend_from_slice(&slots[kept.len()]);
+    out
+}
+
 /// Index of each of `pairs` in the sorted `other`, or `usize::MAX`.
 fn index_map(pairs: &[(u32, u32)], other: &[(u32, u32)]) -> Vec<usize> {
     let mut out = vec![usize::MAX; pairs.len()];
@@ -1014,12 +1044,23 @@ impl Factors {
 
     fn factorize(&mut self, j: usize) {
         self.stamp += 1;
-        let e = &mut self.entries[j];
-        // a pattern factorised many times: a nested dissection pays
-        if self.dissect && !e.m.is_analysed() && e.m.order.is_none() {
-            let o = e.m.nested_dissection();
+        // a pattern factorised many times: a nested dissection pays. Under fixed steps each
+        // step's pattern is new but close to the last one's: its order is inherited (new
+        // pairs last) until they reach [`REORDER_FRACTION`] of the pattern
+        if self.dissect && !self.entries[j].m.is_analysed() && self.entries[j].m.order.is_none() {
+            let inherited = self.latest().filter(|&k| self.steps && k != j).and_then(|k| {
+                let (a, p) = (&self.entries[j].m, &self.entries[k].m);
+                let order = p.order.as_deref()?;
+                let beyond = index_map(a.pairs(), p.pairs()).iter().filter(|&&t| t == usize::MAX).count();
+                let appended = self.entries[k].appended + beyond;
+                ((appended as f64) < REORDER_FRACTION * a.dim() as f64).then(|| (inherit_order_near(order, p.pairs(), a.pairs()), appended))
+            });
+            let e = &mut self.entries[j];
+            let (o, appended) = inherited.unwrap_or_else(|| (e.m.nested_dissection(), 0));
             e.m.set_order(Some(o));
+            e.appended = appended;
         }
+        let e = &mut self.entries[j];
         self.counts.symbolic += e.m.factorize() as u64;
         self.counts.numeric += 1;
         e.stamp = self.stamp;
@@ -1556,6 +1597,28 @@ mod tests {
         let mut sorted = o.clone();
         sorted.sort();
         assert_eq!(sorted, (0..pairs.len()).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn an_inherited_order_puts_new_contacts_after_their_neighbours() {
+        // a chain's nested dissection, then the pattern of the next step: two contacts gone,
+        // two new (one touching particle 20, one touching no kept contact's particles)
+        let old: Vec<(u32, u32)> = (0..40u32).flat_map(|i| [(i, i + 1), (i, (i + 7) % 41)]).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+        let order = NMatrix::new(&old, 41).nested_dissection();
+        let mut new: Vec<(u32, u32)> = old.iter().copied().filter(|&p| p != (3, 4) && p != (10, 17)).chain([(20, 22), (41, 42)]).collect();
+        new.sort();
+        let o = inherit_order_near(&order, &old, &new);
+        let mut sorted = o.clone();
+        sorted.sort();
+        assert_eq!(sorted, (0..new.len()).collect::<Vec<_>>(), "a permutation");
+        let at = |p: (u32, u32)| o.iter().position(|&c| new[c] == p).unwrap();
+        // the kept contacts in their old relative order
+        let kept: Vec<(u32, u32)> = order.iter().map(|&t| old[t]).filter(|p| new.contains(p)).collect();
+        assert_eq!(kept, o.iter().map(|&c| new[c]).filter(|p| old.contains(p)).collect::<Vec<_>>());
+        // (20, 22) right after the last kept contact of particle 20 or 22
+        let last = kept.iter().rposition(|&(i, k)| [i, k].iter().any(|x| *x == 20 || *x == 22)).unwrap();
+        assert_eq!(at((20, 22)), at(kept[last]) + 1);
+        assert_eq!(at((41, 42)), 0, "no neighbour: first");
     }
 
     #[test]
