@@ -18,6 +18,11 @@ value for each of its values in order::
     [along.p]
     "accuracy.step" = [1e-4, 1e-4, 3e-5, 1e-5]   # one per value of p
 
+and fields of one run only, by the path of its folder (a run that needs another method)::
+
+    [at."seed=3/p=10.0"]
+    "prepare.equilibration_integrator" = "steps"
+
 and ``ladder = "p"``: each run after the first pressure starts from the end of
 the run at the previous pressure (same other parameters) instead of from a random packing.
 With ``ladder_stride = k`` a run starts from the run k pressures before it, so that k
@@ -151,10 +156,13 @@ class Sweep:
     ladder_stride: int = 1
     #: fields set along a varied parameter: (parameter, ((field, one value per its value), ...))
     along: tuple[tuple[str, tuple[tuple[str, tuple[Any, ...]], ...]], ...] = ()
+    #: fields set in one run only: (its path, ((field, value), ...))
+    at: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
 
     @classmethod
     def build(cls, template: Scene | str | Path | Mapping[str, Any], vary: Mapping[str, Sequence[Any]], ladder: str | None = None,
-              ladder_stride: int = 1, along: Mapping[str, Mapping[str, Sequence[Any]]] | None = None) -> Sweep:
+              ladder_stride: int = 1, along: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
+              at: Mapping[str, Mapping[str, Any]] | None = None) -> Sweep:
         """Validates a template (a Scene, a TOML path or a dict) and the parameters."""
         if isinstance(template, Mapping):
             template = Scene.from_dict(dict(template))
@@ -204,7 +212,20 @@ class Sweep:
                 _assign({}, ALIASES.get(str(field), str(field)), None, f"along.{key}.{field}")  # a dotted field
                 given.append((str(field), tuple(values)))
             follow.append((str(key), tuple(given)))
-        sw = cls(template, tuple(items), ladder, ladder_stride, tuple(follow))
+        if not isinstance(at or {}, Mapping):
+            raise InputError(f"invalid at = {at!r}: allowed is a table [at.\"RUN\"] of field = value, RUN a run's path")
+        only = []
+        for key, fields in (at or {}).items():
+            if not isinstance(fields, Mapping) or not fields:
+                raise InputError(f"invalid at.{json.dumps(key)} = {fields!r}: allowed is a table of field = value")
+            for field in fields:
+                _assign({}, ALIASES.get(str(field), str(field)), None, f"at.{json.dumps(key)}.{field}")  # a dotted field
+            only.append((str(key), tuple((str(f), v) for f, v in fields.items())))
+        paths = [r.path for r in cls(template, tuple(items), ladder, ladder_stride, tuple(follow)).runs()]
+        for key, _ in only:
+            if key not in paths:
+                raise InputError(f"invalid at.{json.dumps(key)}: no such run; allowed are the sweep's runs ({', '.join(paths[:3])}, ...)")
+        sw = cls(template, tuple(items), ladder, ladder_stride, tuple(follow), tuple(only))
         sw.runs()  # every combination must be a valid scene
         return sw
 
@@ -224,9 +245,9 @@ class Sweep:
     def from_dict(cls, data: Mapping[str, Any], base: str | Path = ".") -> Sweep:
         """The structure of the sweep file: ``scene`` (a path relative to ``base``) or
         ``template`` (the scene inline), and ``vary``."""
-        unknown = set(data) - {"scene", "template", "set", "vary", "along", "ladder", "ladder_stride"}
+        unknown = set(data) - {"scene", "template", "set", "vary", "along", "at", "ladder", "ladder_stride"}
         if unknown:
-            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary, along, ladder, ladder_stride")
+            raise InputError(f"invalid sweep field(s) {sorted(unknown)}: allowed are scene, template, set, vary, along, at, ladder, ladder_stride")
         if ("scene" in data) == ("template" in data):
             raise InputError("invalid sweep: give exactly one of scene = \"FILE.toml\" and [template]")
         template = Scene.from_dict(data["template"]) if "template" in data else Scene.load(Path(base) / str(data["scene"]))
@@ -241,7 +262,7 @@ class Sweep:
                 template = Scene.from_dict(d)
             except InputError as e:
                 raise InputError(f"invalid sweep set: {e}") from None
-        return cls.build(template, data.get("vary", {}), data.get("ladder"), data.get("ladder_stride", 1), data.get("along"))
+        return cls.build(template, data.get("vary", {}), data.get("ladder"), data.get("ladder_stride", 1), data.get("along"), data.get("at"))
 
     def runs(self) -> list[Run]:
         """Every combination of the values, in the order of the parameters."""
@@ -266,7 +287,16 @@ class Sweep:
                 for part in ALIASES.get(key, key).split("."):
                     node = node[part]
                 partition[j] = (partition[j][0], node)
-            out.append(Run(tuple(partition), scene))
+            run = Run(tuple(partition), scene)
+            fields = dict(self.at).get(run.path)
+            if fields:
+                for field, value in fields:
+                    _assign(d, ALIASES.get(field, field), value, f"at.{json.dumps(run.path)}.{field}")
+                try:
+                    run = Run(run.partition, Scene.from_dict(d))
+                except InputError as e:
+                    raise InputError(f"invalid sweep run at.{json.dumps(run.path)}: {e}") from None
+            out.append(run)
         if self.ladder is None:
             return out
         # each run after the first pressures starts from the run ladder_stride pressures
@@ -291,6 +321,7 @@ class Sweep:
         body = "\n".join("[template." + line[1:] if line.startswith("[") else line for line in self.template.to_toml().splitlines())
         along = "".join(f"\n[along.{json.dumps(k)}]\n" + "".join(f"{json.dumps(f)} = [{', '.join(_toml_value(v) for v in vals)}]\n" for f, vals in fields)
                         for k, fields in self.along)
+        along += "".join(f"\n[at.{json.dumps(k)}]\n" + "".join(f"{json.dumps(f)} = {_toml_value(v)}\n" for f, v in fields) for k, fields in self.at)
         head = f"ladder = {json.dumps(self.ladder)}\n" if self.ladder else ""
         head += f"ladder_stride = {self.ladder_stride}\n" if self.ladder_stride != 1 else ""
         head += "\n" if head else ""

@@ -379,7 +379,10 @@ def handover_run(job: tuple[int, str, int, int, float, float, float, float]) -> 
             series[k].append(obs[k])
     ev = sim.events().to_pydict()
     coll = [i for i, k in enumerate(ev["kind"]) if k == "collision"]
-    means = {k: float(np.mean(v)) for k, v in series.items()}
+    # δz is undefined in a sample whose every particle is a rattler (no rigid cluster: small N
+    # near jamming); such samples are left out of its mean and counted
+    means = {k: float(np.nanmean(v)) for k, v in series.items()}
+    means["no_rigid_cluster"] = float(np.mean(np.isnan(series["delta_z"])))
     means["f_coll"] = float(np.mean([ev["f_coll"][i] for i in coll]))
     means["omega_c"] = float(np.mean([ev["omega_c"][i] for i in coll]))
     return dict(seed=seed, how=how, prepare_s=prep, means=means)
@@ -401,6 +404,10 @@ def handover(args: argparse.Namespace) -> None:
         lines.append(f"| {LABELS.get(k, k)} | {a.mean():.5g} ± {a.std(ddof=1) / math.sqrt(a.size):.2g} | "
                      f"{b.mean():.5g} ± {b.std(ddof=1) / math.sqrt(b.size):.2g} | {abs(a.mean() - b.mean()) / se:.1f} |")
     t = {how: np.mean([r["prepare_s"] for r in res if r["how"] == how]) for how in ("events", "steps")}
+    none = {how: np.mean([r["means"]["no_rigid_cluster"] for r in res if r["how"] == how]) for how in ("events", "steps")}
+    if any(none.values()):
+        lines += ["", f"Samples without a rigid cluster (every particle a rattler; left out of δz): exact {100 * none['events']:.1f} %, "
+                  f"steps {100 * none['steps']:.1f} %."]
     lines += ["", f"Preparation and equilibration, mean wall time per seed: exact {t['events']:.1f} s, steps {t['steps']:.1f} s "
               f"({t['events'] / t['steps']:.1f}× faster)."]
     table = "\n".join(lines)

@@ -406,6 +406,35 @@ def test_along_sets_a_field_for_each_value_of_a_parameter(tmp_path):
     assert _grows(plain, changed, tmp_path) == "its run p=30.0/seed=1 has another scene"
 
 
+def test_at_sets_fields_of_one_run(tmp_path):
+    """[at."RUN"] sets fields of that run only (on top of [along]), reads back from the
+    sweep's TOML and names what is wrong with a bad one; a run not started may take it."""
+    from asm_rs.sweeps import _grows
+
+    vary = {"seed": [1, 2], "p": [30.0, 1000.0]}
+    along = {"p": {"prepare.equilibration_integrator": ["events", "steps"]}}
+    at = {"seed=2/p=30.0": {"prepare.equilibration_integrator": "steps", "accuracy.step": 1e-3, "prepare.equilibration_collisions": 500}}
+    sw = asm_rs.Sweep.build(TEMPLATE, vary, ladder="p", along=along, at=at)
+    got = {r.path: (r.scene.prepare.equilibration_integrator, r.scene.accuracy.step, r.scene.prepare.equilibration_collisions, r.after)
+           for r in sw.runs()}
+    step = TEMPLATE.accuracy.step
+    assert got == {"seed=1/p=30.0": ("events", step, None, None), "seed=1/p=1000.0": ("steps", step, None, "seed=1/p=30.0"),
+                   "seed=2/p=30.0": ("steps", 1e-3, 500, None), "seed=2/p=1000.0": ("steps", step, None, "seed=2/p=30.0")}
+    again = asm_rs.Sweep.from_dict(tomllib.loads(sw.to_toml()))
+    assert again == sw and [r.scene for r in again.runs()] == [r.scene for r in sw.runs()]
+    for bad, match in [({"seed=3/p=30.0": {"accuracy.step": 1e-3}}, r'at."seed=3/p=30.0": no such run; allowed are the sweep\'s runs \(seed=1/p=30.0'),
+                       ({"seed=1/p=30.0": {}}, r'at."seed=1/p=30.0" = \{\}: allowed is a table of field = value'),
+                       ({"seed=1/p=30.0": {"step": 1e-3}}, r'at."seed=1/p=30.0".step'),
+                       ({"seed=1/p=30.0": {"accuracy.step": -1.0}}, r"accuracy.step = -1.0")]:
+        with pytest.raises(asm_rs.InputError, match=match):
+            asm_rs.Sweep.build(TEMPLATE, vary, ladder="p", along=along, at=bad)
+    plain = asm_rs.Sweep.build(TEMPLATE, vary, ladder="p", along=along)
+    assert _grows(plain, sw, tmp_path) == ""
+    (tmp_path / "runs" / "seed=2/p=30.0").mkdir(parents=True)
+    (tmp_path / "runs" / "seed=2/p=30.0" / "status.json").write_text("{}")
+    assert _grows(plain, sw, tmp_path) == "its run seed=2/p=30.0 has another scene"
+
+
 def test_progress_counts_equilibration_and_run_collisions(tmp_path, capsys):
     from asm_rs.sweeps import _Progress
 
