@@ -312,6 +312,14 @@ def state_3d_n2000(p: float) -> dict:
     return state(3, 2000, p) if p == 100.0 else state(3, 2000, p, seed=8, start="near_jamming")
 
 
+def timed(sim: asm_rs.Simulation, warm: float, strain: float) -> tuple[float, dict, dict]:
+    """Wall time of ``strain`` after ``warm`` of shear, and the work counters before and after."""
+    sim.run(warm)
+    s0, t0 = sim.stats(), time.perf_counter()
+    sim.run(strain)
+    return time.perf_counter() - t0, s0, sim.stats()
+
+
 def step_solvers(args: argparse.Namespace) -> None:
     """Fixed steps by `reuse` and by `pcg` (CG on a factor of the same step's positions only)."""
     cases = [("2D", 1024, 100.0, lambda: state(2, 1024, 100.0)), ("2D", 4096, 100.0, lambda: tile(state(2, 1024, 100.0), 2)),
@@ -325,10 +333,7 @@ def step_solvers(args: argparse.Namespace) -> None:
         for _ in range(2):  # in turn, twice: the machine's speed drifts
             for solver in ("reuse", "pcg"):
                 sim = simulation(st, p, dict(integrator="steps", accuracy=dict(step=h, solver=solver)))
-                sim.run(3 * h)
-                s0, t0 = sim.stats(), time.perf_counter()
-                sim.run(steps * h)
-                dt, s1 = time.perf_counter() - t0, sim.stats()
+                dt, s0, s1 = timed(sim, 3 * h, steps * h)
                 per = {k: (s1[k] - s0[k]) / steps for k in ("numeric_factorizations", "solves", "pcg_iterations")}
                 lines.append(f"| {dim} N = {n} | {p:g} | {h:g} | {solver} | {1e3 * dt / steps:.1f} | {per['numeric_factorizations']:.2f} | "
                              f"{per['solves']:.1f} | {per['pcg_iterations']:.2f} | {sim.packing_fraction:.8f} |")
@@ -347,10 +352,7 @@ def presets(args: argparse.Namespace) -> None:
         for _ in range(2):  # in turn, twice: the machine's speed drifts
             for preset in ("balanced", "fast"):
                 sim = simulation(st, p, dict(accuracy=preset))
-                sim.run(0.25 * strain)
-                s0, t0 = sim.stats(), time.perf_counter()
-                sim.run(strain)
-                dt, s1 = time.perf_counter() - t0, sim.stats()
+                dt, s0, s1 = timed(sim, 0.25 * strain, strain)
                 pair = sim.floor()["solve_pair_seconds"]  # the floor's solve pair, timed right after
                 c = s1["collisions"] - s0["collisions"]
                 per = {k: (s1[k] - s0[k]) / c for k in ("solves", "numeric_factorizations", "steps")}
