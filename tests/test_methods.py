@@ -72,6 +72,23 @@ def distance(a: asm_rs.Simulation, b: asm_rs.Simulation) -> float:
     return float(np.abs(x - L * np.round(x / L)).max())
 
 
+def test_fixed_steps_by_pcg_take_the_steps_of_a_direct_solver() -> None:
+    """Under fixed steps pcg iterates only on a factor of the step's own positions, bordered
+    for the contacts its LCP's rounds change: the same steps as reuse's direct solves (2D
+    N = 256, p = 100, 30 steps: positions within 1e-9), with CG iterations in place of most
+    factorisations."""
+    sim = asm_rs.Simulation.prepare(dim=2, n=256, pressure=100.0, seed=1, equilibration_strain=0.01)
+    st = dict(positions=sim.positions, radii=sim.radii, box_length=sim.box_length,
+              lees_edwards_offset=sim.lees_edwards_offset, ensemble="pressure", pressure=100.0)
+    runs = {solver: asm_rs.Simulation.from_state(**st, integrator="steps", accuracy={"step": 1e-4, "solver": solver}).run(30e-4)  # type: ignore[arg-type]
+            for solver in ("reuse", "pcg")}
+    assert distance(runs["pcg"], runs["reuse"]) < 1e-9
+    work = {k: v.stats() for k, v in runs.items()}
+    assert work["pcg"]["steps"] == work["reuse"]["steps"] == 30
+    assert work["pcg"]["pcg_iterations"] > 30 and work["reuse"]["pcg_iterations"] == 0
+    assert work["pcg"]["numeric_factorizations"] < 0.6 * work["reuse"]["numeric_factorizations"], work
+
+
 def test_steps_converge_on_a_small_state_at_first_order(dense: dict[str, object]) -> None:
     st, ex = dense["state"], dense["exact"]
     steps = [1e-4, 1e-5, 1e-6]
