@@ -1045,8 +1045,9 @@ impl Factors {
     fn factorize(&mut self, j: usize) {
         self.stamp += 1;
         // a pattern factorised many times: a nested dissection pays. Under fixed steps each
-        // step's pattern is new but close to the last one's: its order is inherited (new
-        // pairs last) until they reach [`REORDER_FRACTION`] of the pattern
+        // step's pattern is new but close to the last one's: its order is inherited (each new
+        // pair after its neighbours, `inherit_order_near`) until the pairs placed so reach
+        // [`REORDER_FRACTION`] of the pattern
         if self.dissect && !self.entries[j].m.is_analysed() && self.entries[j].m.order.is_none() {
             let inherited = self.latest().filter(|&k| self.steps && k != j).and_then(|k| {
                 let (a, p) = (&self.entries[j].m, &self.entries[k].m);
@@ -1078,7 +1079,7 @@ impl Factors {
     /// steps only when that factor is of the same positions and at most [`BORDER_MAX`]
     /// contacts differ: the bordered factor is then exact and CG ends in an iteration or two
     /// (the rounds of one step's LCP), where a factor of the last step's positions took tens
-    /// an LCP solve.
+    /// of iterations a solve.
     fn iterates(&self, j: usize) -> bool {
         let Some(k) = self.latest().filter(|_| self.policy == SolverPolicy::Pcg && !self.entries[j].m.is_factored()) else {
             return false;
