@@ -221,12 +221,11 @@ class Sweep:
             for field in fields:
                 _assign({}, ALIASES.get(str(field), str(field)), None, f"at.{json.dumps(key)}.{field}")  # a dotted field
             only.append((str(key), tuple((str(f), v) for f, v in fields.items())))
-        paths = [r.path for r in cls(template, tuple(items), ladder, ladder_stride, tuple(follow)).runs()]
+        sw = cls(template, tuple(items), ladder, ladder_stride, tuple(follow), tuple(only))
+        paths = [r.path for r in sw.runs()]  # every combination must be a valid scene
         for key, _ in only:
             if key not in paths:
                 raise InputError(f"invalid at.{json.dumps(key)}: no such run; allowed are the sweep's runs ({', '.join(paths[:3])}, ...)")
-        sw = cls(template, tuple(items), ladder, ladder_stride, tuple(follow), tuple(only))
-        sw.runs()  # every combination must be a valid scene
         return sw
 
     @classmethod

@@ -290,10 +290,7 @@ def scaling(args: argparse.Namespace) -> None:
             # about as many collisions (exact: ∝ N per unit strain), steps (after half as many) or
             # soft steps (their length is 1/(2 k z_max): about 2000) at every N
             strain = {"exact": exact_strain * 256 / n, "steps": steps * args.step, "soft": 200.0 / args.stiffness}[method(name)]
-            sim.run(0.5 * strain)
-            t0 = time.perf_counter()
-            sim.run(strain)
-            row[name] = (time.perf_counter() - t0) / strain
+            row[name] = timed(sim, 0.5 * strain, strain)[0] / strain
         print(f"  N={n:6d} " + "  ".join(f"{k}: {v:10.1f} s" for k, v in row.items() if k != "n"), flush=True)
         rows.append(row)
     lines = ["| N | " + " | ".join(f"{k} [s / strain]" for k in methods) + " |", "|---:|" + "---:|" * len(methods)]
