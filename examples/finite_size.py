@@ -5,7 +5,10 @@
 
 Each argument is the folder of a reproduced sweep (``asm-rs reproduce``; its
 ``analysis/per_pressure.parquet``) of one N, its template's ``system.n``; a recorded
-``per_pressure.csv`` is taken as ``N=PATH`` (θ then from nowhere). Per N and pressure:
+``per_pressure.csv`` is taken as ``N=PATH`` (θ then from nowhere), and a table this script
+wrote before (``OUT.csv``, its column ``n``) as its path: its rows of every N with their θ,
+so that sweeps whose run folders are gone keep their place (a later source of the same N
+replaces them). Per N and pressure:
 
 - the runs (``seeds``) and whether every recorded window passes the stationarity test
   (``stationary``, as ``reproduce`` marks it; both empty for a table without them);
@@ -59,6 +62,13 @@ def theta_per_pressure(out: Path) -> pl.DataFrame:
     return pl.DataFrame(rows, schema=schema)
 
 
+def earlier_table(path: str) -> pl.DataFrame:
+    """The rows of an earlier ``OUT.csv``, each N's as :func:`one_n` gives them."""
+    t = pl.read_csv(path)
+    return t.select("p", *(c for q in QUANTITIES for c in (q, f"{q}_sem")), "omega_c_tail_index", "omega_c_beyond_n", "seeds",
+                    "stationary", "n", "theta", "theta_low", "theta_high").with_columns(pl.col("p").cast(pl.Float64))
+
+
 def one_n(source: str) -> pl.DataFrame:
     """The rows of one N: a reproduced sweep's folder, or ``N=PATH`` of a per_pressure.csv."""
     if "=" in source and source.endswith(".csv"):
@@ -88,7 +98,11 @@ def one_n(source: str) -> pl.DataFrame:
 def finite_size(sources: list[str]) -> pl.DataFrame:
     """Every N's rows, with Ω_c/N, the distance of each quantity from the largest N's at the
     same pressure (in combined standard errors) and the regime."""
-    t = pl.concat([one_n(s) for s in sources], how="diagonal_relaxed").sort("p", "n")
+    parts: list[pl.DataFrame] = []
+    for s in sources:
+        part = earlier_table(s) if s.endswith(".csv") and "=" not in s else one_n(s)
+        parts = [q.filter(~pl.col("n").is_in(part["n"].unique().to_list())) for q in parts] + [part]
+    t = pl.concat(parts, how="diagonal_relaxed").sort("p", "n")
     ref = t.filter(pl.col("n") == pl.col("n").max().over("p")).select(
         "p", *(pl.col(c).alias(f"{c}_ref") for q in QUANTITIES for c in (q, f"{q}_sem")))
     t = t.join(ref, on="p", how="left")
@@ -151,7 +165,7 @@ def figure(t: pl.DataFrame, path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("sources", nargs="+", help="reproduced sweep folders (one N each), or N=PATH of a per_pressure.csv")
+    ap.add_argument("sources", nargs="+", help="reproduced sweep folders (one N each), N=PATH of a per_pressure.csv, or an earlier OUT.csv")
     ap.add_argument("--out", default="finite_size", help="path of the outputs, without suffix (default: finite_size)")
     a = ap.parse_args()
     t = finite_size(a.sources)

@@ -46,6 +46,7 @@ import csv
 import math
 import sys
 import time
+from typing import Any
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -177,7 +178,7 @@ def front(args: argparse.Namespace) -> None:
     ref = results["exact, tightest"]
     base = results["exact, balanced"]["per_strain"]
     th_ref, th_se = theta(ref["forces"])
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name in settings(p):
         if name not in results:
             continue
@@ -217,10 +218,10 @@ def front(args: argparse.Namespace) -> None:
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"Reference: exact, tightest ({ref['per_strain']:.1f} s per unit strain); θ = {th_ref:.3f} ± {th_se:.3f}.",
               "", "| method | within 1 SE on every mean | speed-up | within 3 SE | speed-up |", "|---|---|---:|---|---:|"]
-    for m in ("exact", "steps", "soft"):
-        cells = [m]
+    for how in ("exact", "steps", "soft"):
+        cells = [how]
         for bound in (1.0, 3.0):
-            ok = [r for r in rows if r["method"] == m and r["worst"] <= bound and r["setting"] != "exact, tightest"]
+            ok = [r for r in rows if r["method"] == how and r["worst"] <= bound and r["setting"] != "exact, tightest"]
             best = min(ok, key=lambda r: r["s_per_strain"]) if ok else None
             cells += [best["setting"], f"{best['speedup']:.2f}"] if best else ["none", "–"]
         lines.append("| " + " | ".join(cells) + " |")
@@ -279,7 +280,7 @@ def scaling(args: argparse.Namespace) -> None:
 
         def load(n: int) -> dict:
             return state(2, n, p) if n <= 1024 else tile(base, round(math.sqrt(n / 1024)))
-    methods = {"exact, fast": dict(accuracy="fast"), f"steps, dγ={args.step:g}": dict(integrator="steps", accuracy=dict(step=args.step)),
+    methods: dict[str, dict[str, Any]] = {"exact, fast": dict(accuracy="fast"), f"steps, dγ={args.step:g}": dict(integrator="steps", accuracy=dict(step=args.step)),
                f"soft, p/k={p / args.stiffness:g}": dict(model="soft", stiffness=args.stiffness)}
     rows = []
     for n in sizes:
@@ -363,8 +364,8 @@ def presets(args: argparse.Namespace) -> None:
 def handover_run(job: tuple[int, str, int, int, float, float, float, float]) -> dict:
     seed, how, dim, n, p, equilibration, strain, step = job
     t0 = time.perf_counter()
-    kw = dict(integrator="steps", accuracy=dict(step=step)) if how == "steps" else {}
-    sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=p, seed=seed, equilibration_strain=equilibration,
+    kw: dict[str, Any] = dict(integrator="steps", accuracy=dict(step=step)) if how == "steps" else {}
+    sim = asm_rs.Simulation.prepare(dim=3 if dim == 3 else 2, n=n, pressure=p, seed=seed, equilibration_strain=equilibration,
                                     max_compression_rate=1.0, **kw)
     if how == "steps":
         sim.to_exact()

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+from polars.testing import assert_frame_equal
 import pytest
 
 import asm_rs
@@ -211,6 +212,14 @@ def test_finite_size_table_of_a_reproduction(quick, tmp_path):
                         f"256={tmp_path / 'per_pressure.csv'}", "--out", str(tmp_path / "fs")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "fs.png").stat().st_size > 0 and "| 128 | 10 |" in (tmp_path / "fs.md").read_text()
+    # the table written is a source again (sweeps whose folders are gone): the same rows, θ
+    # kept; a later source of the same N replaces its rows, the other N's stay
+    again = fs.finite_size([str(tmp_path / "fs.csv")])
+    written = pl.read_csv(tmp_path / "fs.csv")
+    cols = [*fs.QUANTITIES, "theta", "theta_low", "seeds", "stationary", "regime", "omega_c_vs_largest"]
+    assert_frame_equal(again.select(cols), written.select(cols), check_dtypes=False)
+    replaced = fs.finite_size([str(tmp_path / "fs.csv"), str(out)])
+    assert replaced.shape == written.shape and replaced.filter(pl.col("n") == 128)["theta"].to_list() == small["theta"].to_list()
 
 
 def test_finite_size_marks_a_response_cut_off_by_the_box(tmp_path):
