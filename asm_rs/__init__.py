@@ -10,7 +10,7 @@ from ._progress import PrepareProgress
 from ._simulation import Accuracy, Simulation, accuracy_preset
 from .runner import info, read_table, run_scene
 from .scene import Scene
-from .sweeps import Sweep, scan, sweep, sweep_info
+from .sweeps import Sweep, scan, sweep, sweep_info, thin
 from .errors import AsmError, InputError, MissingDependencyError, NumericalError, OverlapError, UnreachableError
 
 __all__ = [
@@ -34,4 +34,5 @@ __all__ = [
     "scan",
     "sweep",
     "sweep_info",
+    "thin",
 ]

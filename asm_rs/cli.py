@@ -7,6 +7,8 @@
                                         resumes unfinished ones); --scheduler ADDRESS for Dask
     asm-rs reproduce SWEEP.toml --out DIR   the sweep, then the seed's figures and exponent
     asm-rs reproduce --quick --out DIR      table (DIR/analysis, DIR/figures); --quick: 2D
+    asm-rs thin DIR [--snapshots K]     keep each run's last K snapshots (what the analyses
+                                        read), so that the folder fits in version control
 """
 
 from __future__ import annotations
@@ -35,6 +37,14 @@ def _run(a: argparse.Namespace) -> int:
             return 2
         out = run_scene(a.scene, a.out, progress=not a.quiet)
     return _info_exit(out, strict=True)
+
+
+def _thin(a: argparse.Namespace) -> int:
+    from .sweeps import thin
+
+    removed = thin(a.dir, a.snapshots)
+    print(f"removed {removed['parts']} snapshot parts ({removed['bytes'] / 1e6:.1f} MB); each run keeps its last {a.snapshots} snapshots")
+    return 0
 
 
 def _sweep(a: argparse.Namespace) -> int:
@@ -179,6 +189,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="analyse the finished runs of the sweep in --out as they are, without running it (beside a running sweep)")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress, no table")
     rp.set_defaults(func=_reproduce)
+    t = sub.add_parser("thin", help="remove the snapshots before each run's last ones (what the analyses read)")
+    t.add_argument("dir", help="run or sweep folder (not while its sweep runs)")
+    t.add_argument("--snapshots", type=int, default=10, help="snapshots kept per run (default: 10, what the analyses read)")
+    t.set_defaults(func=_thin)
     a = ap.parse_args(argv)
     _quiet = bool(getattr(a, "quiet", False))
     if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:

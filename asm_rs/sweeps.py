@@ -81,7 +81,7 @@ from ._progress import mmss, progress_line
 from .runner import _status, _write_atomic, finished, info, run_scene
 from .scene import RunSpec, Scene, _toml_value, tomllib
 
-__all__ = ["Sweep", "sweep", "sweep_info", "scan", "ALIASES"]
+__all__ = ["Sweep", "sweep", "sweep_info", "scan", "thin", "ALIASES"]
 
 #: Short parameter names and the scene fields they set.
 ALIASES = {
@@ -663,6 +663,50 @@ def scan(out: str | Path, table: str, *, finished: bool = False) -> Any:
     if done.is_empty():
         raise InputError(f"invalid out = {str(out)!r}: the sweep has no finished run yet; allowed with finished=True is a sweep with one")
     return lazy.join(done.lazy(), on=keys, how="semi")
+
+
+def thin(out: str | Path, snapshots: int = 10) -> dict[str, int]:
+    """Removes from each run of the sweep (or the run) in ``out`` the snapshot parts that
+    hold only snapshots before its last ``snapshots``, in ``snapshots`` and
+    ``snapshot_contacts`` alike; every other table stays whole.
+
+    The analyses read a run's last snapshots only (``asm_rs.reproduce.N_SNAPSHOTS``, 10),
+    and snapshots are most of a recorded 3D folder (about 180 kB each at N = 2000): thinned,
+    a folder can be kept in version control. A run in progress may be thinned between
+    sessions: it resumes as before (its checkpoint knows only the parts after the last one
+    kept) and keeps adding snapshots. Not while a driver runs the sweep.
+
+    Returns the number of parts removed and their bytes (``parts``, ``bytes``).
+    """
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    out = Path(out)
+    if isinstance(snapshots, bool) or not isinstance(snapshots, int) or snapshots < 1:
+        raise InputError(f"invalid snapshots = {snapshots!r}: allowed is an integer >= 1")
+    if not (out / "sweep.toml").is_file() and not (out / "scene.toml").is_file():
+        raise InputError(f"invalid out = {str(out)!r}: no sweep.toml or scene.toml there; allowed is a run or sweep folder")
+
+    def strains(part: Path) -> Any:
+        return pq.read_table(part, columns=["strain"]).column(0).to_numpy()
+
+    removed = {"parts": 0, "bytes": 0}
+    lock = _lock(out) if (out / "sweep.toml").is_file() else contextlib.nullcontext()
+    with lock:
+        runs = sorted({part.parent for part in (out / "snapshots").rglob("part-*.parquet")})
+        for run in runs:
+            kept = np.unique(np.concatenate([strains(part) for part in run.glob("part-*.parquet")]))
+            if kept.size <= snapshots:
+                continue
+            first = kept[-snapshots]
+            for table in ("snapshots", "snapshot_contacts"):
+                for part in (out / table / run.relative_to(out / "snapshots")).glob("part-*.parquet"):
+                    s = strains(part)
+                    if s.size and s.max() < first:
+                        removed["bytes"] += part.stat().st_size
+                        removed["parts"] += 1
+                        part.unlink()
+    return removed
 
 
 # ---------------------------------------------------------------------- execution backends

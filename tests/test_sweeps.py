@@ -147,6 +147,55 @@ def test_a_sweep_with_longer_runs_extends_them_bit_for_bit(tmp_path):
     assert after.height > before.height and after.head(before.height).equals(before)
 
 
+def test_thin_keeps_the_last_snapshots_and_the_runs_resume(tmp_path, capsys):
+    """asm-rs thin removes each run's snapshot parts before its last K snapshots (snapshots
+    and their contacts alike; the analyses read the last N_SNAPSHOTS); the other tables stay,
+    and a thinned sweep extended is bit for bit the same sweep made that long unthinned."""
+    import inspect
+
+    from asm_rs.cli import main
+    from asm_rs.reproduce import N_SNAPSHOTS, last_snapshots
+
+    assert inspect.signature(asm_rs.thin).parameters["snapshots"].default == N_SNAPSHOTS
+    scene = TEMPLATE.with_changes(observables={"snapshots": S.Snapshots(interval=0.01)})
+    vary = {"p": [30.0, 100.0], "seed": [1]}
+    out = tmp_path / "s"
+    asm_rs.sweep(scene, vary, out, processes=2)
+    strains = {t: pl.read_parquet(out / t, hive_partitioning=True).group_by("p").agg(pl.col("strain").unique().sort())
+               for t in ("snapshots", "snapshot_contacts")}
+    last = last_snapshots(out, 3)
+    collisions = pl.read_parquet(out / "collisions", hive_partitioning=True)
+    assert main(["thin", str(out), "--snapshots", "3"]) == 0
+    assert "removed" in capsys.readouterr().out
+    for t, before in strains.items():
+        after = pl.read_parquet(out / t, hive_partitioning=True).group_by("p").agg(pl.col("strain").unique().sort())
+        for p in vary["p"]:
+            kept = after.filter(pl.col("p") == p)["strain"][0].to_list()
+            assert len(before.filter(pl.col("p") == p)["strain"][0]) >= 10
+            assert kept == before.filter(pl.col("p") == p)["strain"][0].to_list()[-3:]
+    for p, frames in last_snapshots(out, 3).items():
+        for (s0, c0), (s1, c1) in zip(last[p], frames, strict=True):
+            assert s0.equals(s1) and c0.equals(c1)
+    assert pl.read_parquet(out / "collisions", hive_partitioning=True).equals(collisions)
+    assert asm_rs.thin(out, 3) == {"parts": 0, "bytes": 0}  # nothing more to remove
+    # extended after thinning: the same tables as the longer sweep made unthinned
+    longer = scene.with_changes(run={"strain": 0.15})
+    asm_rs.sweep(longer, vary, out, processes=2)
+    asm_rs.sweep(longer, vary, tmp_path / "direct", processes=2)
+    for p in vary["p"]:
+        path = f"p={p!r}/seed=1"
+        assert_tables_identical(tables_of(out, path), tables_of(tmp_path / "direct", path))
+        for t in ("snapshots", "snapshot_contacts"):
+            thinned, whole = pl.read_parquet(out / t / path), pl.read_parquet(tmp_path / "direct" / t / path)
+            assert thinned["strain"].unique().len() == 3 + 5
+            assert thinned.sort("strain", maintain_order=True).equals(
+                whole.filter(pl.col("strain").is_in(thinned["strain"].unique().implode())).sort("strain", maintain_order=True))
+    with pytest.raises(asm_rs.InputError, match=r"invalid snapshots = 0: allowed is an integer >= 1"):
+        asm_rs.thin(out, 0)
+    with pytest.raises(asm_rs.InputError, match=r"no sweep.toml or scene.toml there"):
+        asm_rs.thin(tmp_path)
+
+
 def test_failed_run_is_recorded_and_the_others_finish(tmp_path):
     # N = 3 cannot carry the pressure: that run fails while preparing
     summary = asm_rs.sweep(TEMPLATE, {"n": [3, 32]}, tmp_path / "s", processes=1).to_pylist()
