@@ -100,6 +100,11 @@ def analyse(out: str | Path, *, quick: bool = False) -> dict[str, pa.Table]:
     coll = scan(out, "collisions", finished=True).collect()
     if "p" not in coll.columns:
         raise InputError(f"invalid out = {str(out)!r}: allowed is the folder of a sweep that varies p")
+    pressures = coll["p"].unique().sort().to_list()
+    if len(pressures) < 2:
+        raise InputError(f"invalid out = {str(out)!r}: its finished runs are all at p = {pressures[0]:g}; allowed is a sweep "
+                         f"with finished runs at two pressures or more (the fits are across pressures; asm-rs info {out} "
+                         "shows where its runs stand)")
     run_keys = ["p", *[k for k in coll.columns if k in ("seed", "n", "dim")]]
     runs = [k for k in run_keys if k != "p"]  # a run's blocks share its slow fluctuations
     units = [*runs, "block"]

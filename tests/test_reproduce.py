@@ -287,7 +287,7 @@ def test_recorded_stationarity_says_whether_the_seeds_share_a_drift():
 def test_last_snapshots_pool_every_seed(tmp_path):
     """θ and the gaps pool the last snapshots of each run at a pressure, every finished
     seed's."""
-    from asm_rs.reproduce import last_snapshots
+    from asm_rs.reproduce import analyse, last_snapshots
 
     d = QUICK["template"]
     template = asm_rs.Scene.from_dict({**d, "system": {**d["system"], "n": 64},
@@ -295,6 +295,9 @@ def test_last_snapshots_pool_every_seed(tmp_path):
                                        "run": {**d["run"], "collisions": 300}})
     asm_rs.sweep(template, {"seed": [1, 2], "p": [100.0]}, tmp_path / "s", processes=1)
     frames = last_snapshots(tmp_path / "s", last=3)[100.0]
+    # one pressure: nothing to fit across, and the error says so
+    with pytest.raises(asm_rs.InputError, match=r"its finished runs are all at p = 100; allowed is a sweep with finished runs at two pressures"):
+        analyse(tmp_path / "s")
     assert [s["seed"][0] for s, _ in frames] == [1, 1, 1, 2, 2, 2]
     for run in (frames[:3], frames[3:]):
         strains = [s["strain"][0] for s, _ in run]
