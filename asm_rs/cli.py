@@ -190,7 +190,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress, no table")
     rp.set_defaults(func=_reproduce)
     t = sub.add_parser("thin", help="remove the snapshots before each run's last ones (what the analyses read)")
-    t.add_argument("dir", help="run or sweep folder (not while its sweep runs)")
+    t.add_argument("dir", help="run or sweep folder (also while its sweep runs)")
     t.add_argument("--snapshots", type=int, default=10, help="snapshots kept per run (default: 10, what the analyses read)")
     t.set_defaults(func=_thin)
     a = ap.parse_args(argv)

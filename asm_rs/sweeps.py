@@ -667,14 +667,15 @@ def scan(out: str | Path, table: str, *, finished: bool = False) -> Any:
 
 def thin(out: str | Path, snapshots: int = 10) -> dict[str, int]:
     """Removes from each run of the sweep (or the run) in ``out`` the snapshot parts that
-    hold only snapshots before its last ``snapshots``, in ``snapshots`` and
+    hold only snapshots before the last ``snapshots`` of its checkpoint, in ``snapshots`` and
     ``snapshot_contacts`` alike; every other table stays whole.
 
     The analyses read a run's last snapshots only (``asm_rs.reproduce.N_SNAPSHOTS``, 10),
     and snapshots are most of a recorded 3D folder (about 180 kB each at N = 2000): thinned,
-    a folder can be kept in version control. A run in progress may be thinned between
-    sessions: it resumes as before (its checkpoint knows only the parts after the last one
-    kept) and keeps adding snapshots. Not while a driver runs the sweep.
+    a folder can be kept in version control. The last snapshots are counted up to the run's
+    checkpoint, and every part after it is kept, so that a run resumed from there (which drops
+    those later parts) still has them. Safe while the sweep runs: parts are written once,
+    atomically, and the runner never reads them back.
 
     Returns the number of parts removed and their bytes (``parts``, ``bytes``).
     """
@@ -684,28 +685,36 @@ def thin(out: str | Path, snapshots: int = 10) -> dict[str, int]:
     out = Path(out)
     if isinstance(snapshots, bool) or not isinstance(snapshots, int) or snapshots < 1:
         raise InputError(f"invalid snapshots = {snapshots!r}: allowed is an integer >= 1")
-    if not (out / "sweep.toml").is_file() and not (out / "scene.toml").is_file():
+    if (out / "sweep.toml").is_file():
+        runs = [(out / "runs" / r.path, r.path) for r in Sweep.load(out / "sweep.toml").runs()]
+    elif (out / "scene.toml").is_file():
+        runs = [(out, ".")]
+    else:
         raise InputError(f"invalid out = {str(out)!r}: no sweep.toml or scene.toml there; allowed is a run or sweep folder")
+
+    def numbered(table: str, path: str) -> list[tuple[int, Path]]:
+        return sorted((int(p.stem.split("-")[1]), p) for p in (out / table / path).glob("part-*.parquet"))
 
     def strains(part: Path) -> Any:
         return pq.read_table(part, columns=["strain"]).column(0).to_numpy()
 
     removed = {"parts": 0, "bytes": 0}
-    lock = _lock(out) if (out / "sweep.toml").is_file() else contextlib.nullcontext()
-    with lock:
-        runs = sorted({part.parent for part in (out / "snapshots").rglob("part-*.parquet")})
-        for run in runs:
-            kept = np.unique(np.concatenate([strains(part) for part in run.glob("part-*.parquet")]))
-            if kept.size <= snapshots:
-                continue
-            first = kept[-snapshots]
-            for table in ("snapshots", "snapshot_contacts"):
-                for part in (out / table / run.relative_to(out / "snapshots")).glob("part-*.parquet"):
-                    s = strains(part)
-                    if s.size and s.max() < first:
-                        removed["bytes"] += part.stat().st_size
-                        removed["parts"] += 1
-                        part.unlink()
+    for run, path in runs:
+        if not (run / "checkpoint.npz").is_file():
+            continue
+        with np.load(run / "checkpoint.npz", allow_pickle=False) as z:
+            saved = json.loads(str(z["meta"])).get("parts", {})
+        before = [p for n, p in numbered("snapshots", path) if n < saved.get("snapshots", 0)]
+        kept = np.unique(np.concatenate([strains(p) for p in before])) if before else np.empty(0)
+        if kept.size <= snapshots:
+            continue
+        first = kept[-snapshots]
+        for table in ("snapshots", "snapshot_contacts"):
+            for n, part in numbered(table, path):
+                if n < saved.get(table, 0) and strains(part).max(initial=-np.inf) < first:
+                    removed["bytes"] += part.stat().st_size
+                    removed["parts"] += 1
+                    part.unlink()
     return removed
 
 

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import polars as pl
 import pyarrow.parquet as pq
@@ -150,7 +151,8 @@ def test_a_sweep_with_longer_runs_extends_them_bit_for_bit(tmp_path):
 def test_thin_keeps_the_last_snapshots_and_the_runs_resume(tmp_path, capsys):
     """asm-rs thin removes each run's snapshot parts before its last K snapshots (snapshots
     and their contacts alike; the analyses read the last N_SNAPSHOTS); the other tables stay,
-    and a thinned sweep extended is bit for bit the same sweep made that long unthinned."""
+    a thinned sweep extended is bit for bit the same sweep made that long unthinned, and a run
+    in progress keeps the last K up to its checkpoint and every part after it."""
     import inspect
 
     from asm_rs.cli import main
@@ -190,6 +192,26 @@ def test_thin_keeps_the_last_snapshots_and_the_runs_resume(tmp_path, capsys):
             assert thinned["strain"].unique().len() == 3 + 5
             assert thinned.sort("strain", maintain_order=True).equals(
                 whole.filter(pl.col("strain").is_in(thinned["strain"].unique().implode())).sort("strain", maintain_order=True))
+    # a run in progress: the last snapshots are counted up to its checkpoint, and the parts
+    # after it (which a resume from there drops) stay
+    run = asm_rs.run_scene(scene, tmp_path / "r")
+
+    def parts(table):
+        return sorted((int(p.stem.split("-")[1]), float(pl.read_parquet(p)["strain"].max())) for p in (run / table).glob("part-*.parquet"))
+
+    snaps, contacts = parts("snapshots"), parts("snapshot_contacts")
+    assert len(snaps) >= 10
+    cut = snaps[len(snaps) // 2]
+    with np.load(run / "checkpoint.npz", allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["parts"] |= {"snapshots": cut[0], "snapshot_contacts": next(n for n, s in contacts if s >= cut[1])}
+    arrays["meta"] = np.asarray(json.dumps(meta))
+    np.savez(run / "checkpoint.npz", **arrays)
+    asm_rs.thin(run, 3)
+    kept = [s for _, s in snaps if s < cut[1]][-3:] + [s for _, s in snaps if s >= cut[1]]
+    assert [s for _, s in parts("snapshots")] == kept
+    assert sorted({s for _, s in parts("snapshot_contacts")}) == kept
     with pytest.raises(asm_rs.InputError, match=r"invalid snapshots = 0: allowed is an integer >= 1"):
         asm_rs.thin(out, 0)
     with pytest.raises(asm_rs.InputError, match=r"no sweep.toml or scene.toml there"):
