@@ -78,7 +78,7 @@ import pyarrow as pa
 
 from .errors import InputError, MissingDependencyError
 from ._progress import mmss, progress_line
-from .runner import _status, _write_atomic, finished, info, run_scene
+from .runner import _status, _write_atomic, finished, info, run_scene, table_dir
 from .scene import RunSpec, Scene, _toml_value, tomllib
 
 __all__ = ["Sweep", "sweep", "sweep_info", "scan", "thin", "ALIASES"]
@@ -686,31 +686,31 @@ def thin(out: str | Path, snapshots: int = 10) -> dict[str, int]:
     if isinstance(snapshots, bool) or not isinstance(snapshots, int) or snapshots < 1:
         raise InputError(f"invalid snapshots = {snapshots!r}: allowed is an integer >= 1")
     if (out / "sweep.toml").is_file():
-        runs = [(out / "runs" / r.path, r.path) for r in Sweep.load(out / "sweep.toml").runs()]
-    elif (out / "scene.toml").is_file():
-        runs = [(out, ".")]
+        runs = [out / "runs" / r.path for r in Sweep.load(out / "sweep.toml").runs()]
+    elif (out / "scene.toml").is_file():  # a run alone, or one of a sweep's
+        runs = [out]
     else:
         raise InputError(f"invalid out = {str(out)!r}: no sweep.toml or scene.toml there; allowed is a run or sweep folder")
 
-    def numbered(table: str, path: str) -> list[tuple[int, Path]]:
-        return sorted((int(p.stem.split("-")[1]), p) for p in (out / table / path).glob("part-*.parquet"))
+    def numbered(table: str, run: Path) -> list[tuple[int, Path]]:
+        return sorted((int(p.stem.split("-")[1]), p) for p in table_dir(run, table).glob("part-*.parquet"))
 
     def strains(part: Path) -> Any:
         return pq.read_table(part, columns=["strain"]).column(0).to_numpy()
 
     removed = {"parts": 0, "bytes": 0}
-    for run, path in runs:
+    for run in runs:
         if not (run / "checkpoint.npz").is_file():
             continue
         with np.load(run / "checkpoint.npz", allow_pickle=False) as z:
             saved = json.loads(str(z["meta"])).get("parts", {})
-        before = [p for n, p in numbered("snapshots", path) if n < saved.get("snapshots", 0)]
+        before = [p for n, p in numbered("snapshots", run) if n < saved.get("snapshots", 0)]
         kept = np.unique(np.concatenate([strains(p) for p in before])) if before else np.empty(0)
         if kept.size <= snapshots:
             continue
         first = kept[-snapshots]
         for table in ("snapshots", "snapshot_contacts"):
-            for n, part in numbered(table, path):
+            for n, part in numbered(table, run):
                 if n < saved.get(table, 0) and strains(part).max(initial=-np.inf) < first:
                     removed["bytes"] += part.stat().st_size
                     removed["parts"] += 1

@@ -167,6 +167,10 @@ def test_thin_keeps_the_last_snapshots_and_the_runs_resume(tmp_path, capsys):
                for t in ("snapshots", "snapshot_contacts")}
     last = last_snapshots(out, 3)
     collisions = pl.read_parquet(out / "collisions", hive_partitioning=True)
+    # one run of the sweep by its folder, then the whole sweep by the CLI
+    asm_rs.thin(out / "runs" / "p=30.0" / "seed=1", 3)
+    assert pl.read_parquet(out / "snapshots" / "p=30.0")["strain"].n_unique() == 3
+    assert pl.read_parquet(out / "snapshots" / "p=100.0")["strain"].n_unique() >= 10
     assert main(["thin", str(out), "--snapshots", "3"]) == 0
     assert "removed" in capsys.readouterr().out
     for t, before in strains.items():
