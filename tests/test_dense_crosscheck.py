@@ -158,7 +158,7 @@ def test_collision_response_equals_dense_solve(dim, n, seed):
     """Each collision's linear response against the dense solve of N x = e_new on the network
     it was computed on (every old contact kept, the new one added: docs/observables.md §2), at
     the positions logged with it: Ω_v = x_new, Δf = −v_coll x, Ω_c = |Δf|²/f_coll², and
-    δσ = −γ·Δf/Ω. (The same solve starts the LCP, so this checks what the LCP is given too.)"""
+    δσ = −γ·Δf/Ω. (The LCP starts on the same matrix, so this checks what the LCP is given too.)"""
     sim = asm_rs.Simulation.prepare(dim=dim, n=n, pressure=100.0, seed=seed, equilibration_strain=0.05)
     sim.set_observe(response_every=1, fields_every=1)
     sim.reset_log()
@@ -180,3 +180,27 @@ def test_collision_response_equals_dense_solve(dim, n, seed):
         assert c["delta_sigma"][j] == pytest.approx(-float(gamma @ df) / volume, rel=1e-9, abs=1e-12 * np.abs(gamma @ np.abs(df)) / volume)
         checked += 1
     assert checked >= 10
+
+
+@pytest.mark.parametrize("solver", ["pcg", "reuse"])
+def test_measuring_the_response_leaves_the_trajectory_alone(solver):
+    """The response is solved aside (`pcg`: after the LCP, on the factor the LCP leaves; a
+    direct policy: before it, the LCP then starting on its factor): a run that measures it at
+    every collision makes the same collisions at the same strains, and ends at the same
+    positions and forces, bit for bit, as one that does not."""
+    base = asm_rs.Simulation.prepare(dim=3, n=128, pressure=100.0, seed=8, equilibration_strain=0.05)
+    runs = {}
+    for measure in (True, False):
+        sim = asm_rs.Simulation.from_state(base.positions, base.radii, base.box_length, lees_edwards_offset=base.lees_edwards_offset,
+                                           ensemble="pressure", pressure=100.0, solver=solver)
+        sim.set_observe(response_every=int(measure))
+        sim.reset_log()
+        sim.run(0.02)
+        runs[measure] = (sim, sim._sim.event_columns(take=False))
+    (m, cm), (b, cb) = runs[True], runs[False]
+    collided = np.asarray(cm["is_collision"])
+    assert collided.sum() >= 20 and m.stats()["responses"] >= 20 and b.stats()["responses"] == 0
+    for col in ("is_collision", "strain", "i", "k", "v_coll", "n_opened"):
+        assert np.array_equal(np.asarray(cm[col]), np.asarray(cb[col]), equal_nan=col == "v_coll"), col  # v_coll: NaN at openings
+    assert np.array_equal(m.positions, b.positions) and np.array_equal(m.contacts, b.contacts) and np.array_equal(m.forces, b.forces)
+    assert np.isfinite(np.asarray(cm["omega_v"])[collided]).all() and np.isnan(np.asarray(cb["omega_v"])).all()

@@ -911,6 +911,16 @@ fn index_map(pairs: &[(u32, u32)], other: &[(u32, u32)]) -> Vec<usize> {
     out
 }
 
+/// Contacts active in `a` and not in the factor that `p` holds, and active in that factor
+/// and not in `a`: what a border of that factor for `a` takes (see [`Border`]).
+fn changed(a: &NMatrix, p: &NMatrix) -> usize {
+    let pmask = p.factor_mask.as_deref().unwrap_or(&[]);
+    let map = if a.pairs() == p.pairs() { (0..a.dim()).collect() } else { index_map(a.pairs(), p.pairs()) };
+    let active = (0..a.dim()).filter(|&c| a.active[c]);
+    let covered = active.clone().filter(|&c| map[c] != usize::MAX && pmask[map[c]]).count();
+    (active.count() - covered) + (pmask.iter().filter(|&&x| x).count() - covered)
+}
+
 struct Entry {
     m: NMatrix,
     /// Epoch of the positions and mask the values were assembled at.
@@ -1087,16 +1097,10 @@ impl Factors {
         if !self.steps {
             return true;
         }
-        let (a, p) = (&self.entries[j], &self.entries[k]);
-        if p.factor_epoch != a.epoch {
+        if self.entries[k].factor_epoch != self.entries[j].epoch {
             return false;
         }
-        let pmask = p.m.factor_mask.as_deref().unwrap_or(&[]);
-        let map = if j == k { (0..a.m.dim()).collect() } else { index_map(a.m.pairs(), p.m.pairs()) };
-        let active = (0..a.m.dim()).filter(|&c| a.m.active[c]);
-        let covered = active.clone().filter(|&c| map[c] != usize::MAX && pmask[map[c]]).count();
-        let changed = (active.count() - covered) + (pmask.iter().filter(|&&x| x).count() - covered);
-        changed <= BORDER_MAX
+        changed(&self.entries[j].m, &self.entries[k].m) <= BORDER_MAX
     }
 
     /// Solves $(N + \rho I) x = b$ in place for matrix `j` (b zero on masked contacts), to
@@ -1227,7 +1231,10 @@ impl Factors {
     /// trajectory does not depend on whether this solve was made.
     pub fn solve_aside(&mut self, a: &mut NMatrix, b: &mut [f64], tol: Tol) {
         if self.policy == SolverPolicy::Pcg && !a.is_factored() {
-            if let Some(k) = self.latest() {
+            // a factor that differs from `a` by more contacts than a border takes would need
+            // about as many CG iterations as a factorisation costs (after a collision that
+            // opened many contacts, refactorised without them)
+            if let Some(k) = self.latest().filter(|&k| changed(a, &self.entries[k].m) <= BORDER_MAX) {
                 let p = &self.entries[k].m;
                 let map = index_map(a.pairs(), p.pairs());
                 // its own border, so that the next solves set theirs up as they would without;

@@ -146,6 +146,41 @@ where
         })
     }
 
+    /// The linear response of the collision of contact `at` of the candidates `cand` (every
+    /// old contact kept, forces `f0` before it; docs/observables.md §2), at the current
+    /// positions, and its fields when `want_fields`. Solved aside: it changes nothing that the
+    /// trajectory depends on.
+    fn response(&mut self, cand: &[(u32, u32)], at: usize, v_coll: f64, f0: &[f64], want_fields: bool) -> Response {
+        let geo = self.geometry(&self.pos, self.bx, cand);
+        let mut e = vec![0.0; cand.len()];
+        e[at] = 1.0;
+        let x = self.solve_refined(cand, &geo, &e);
+        self.stats.responses += 1;
+        let omega_v = x[at];
+        let singular = PROX_SHIFT * omega_v > SINGULAR_RESPONSE;
+        let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
+        let f_coll = df[at];
+        let omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
+        let delta_sigma = -geo.gamma.iter().zip(&df).map(|(g, d)| g * d).sum::<f64>() / self.volume();
+        let fields = want_fields.then(|| {
+            self.stats.fields += 1;
+            let dv = self.vna_of(cand, &geo.normals, &df);
+            Box::new(Fields {
+                contacts: cand.to_vec(),
+                forces: f0.to_vec(),
+                delta_f: df,
+                delta_v: dv.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()).collect(),
+                positions: self.pos.iter().flat_map(|p| p.iter().cloned().collect::<Vec<_>>()).collect(),
+                box_length: self.bx.length,
+                offset: self.bx.offset,
+            })
+        });
+        if singular {
+            return Response { f_coll: f64::NAN, omega_v: f64::NAN, omega_c: f64::NAN, delta_sigma: f64::NAN, singular, fields };
+        }
+        Response { f_coll, omega_v, omega_c, delta_sigma, singular, fields }
+    }
+
     /// Resolves the collision of the pair (i, k) arriving at relative radial velocity `v_coll`.
     /// Returns false (and logs nothing) if the pair ends without a contact force.
     pub(super) fn collide(&mut self, i: u32, k: u32, v_coll: f64) -> Result<bool> {
@@ -166,45 +201,28 @@ where
             .collect();
         let all = vec![true; cand.len()];
         let want_fields = Observe::due(self.observe.fields_every, index);
-        let (mut f_coll, mut omega_v, mut omega_c, mut delta_sigma) = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
-        let mut fields = None;
-        let mut singular = false;
-        if Observe::due(self.observe.response_every, index) || want_fields {
-            // linear response on the network with every old contact kept (docs/observables.md §2)
-            let geo = self.geometry(&self.pos, self.bx, &cand);
-            let mut e = vec![0.0; cand.len()];
-            e[at] = 1.0;
-            let x = self.solve_refined(&cand, &geo, &e);
-            self.stats.responses += 1;
-            omega_v = x[at];
-            singular = PROX_SHIFT * omega_v > SINGULAR_RESPONSE;
-            let df: Vec<f64> = x.iter().map(|v| -v * v_coll).collect();
-            f_coll = df[at];
-            omega_c = df.iter().map(|v| v * v).sum::<f64>() / (f_coll * f_coll);
-            delta_sigma = -geo.gamma.iter().zip(&df).map(|(g, d)| g * d).sum::<f64>() / self.volume();
-            if singular {
-                (f_coll, omega_v, omega_c, delta_sigma) = (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
-            }
-            if want_fields {
-                self.stats.fields += 1;
-                let dv = self.vna_of(&cand, &geo.normals, &df);
-                fields = Some(Box::new(Fields {
-                    contacts: cand.clone(),
-                    forces: f0.clone(),
-                    delta_f: df,
-                    delta_v: dv.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()).collect(),
-                    positions: self.pos.iter().flat_map(|p| p.iter().cloned().collect::<Vec<_>>()).collect(),
-                    box_length: self.bx.length,
-                    offset: self.bx.offset,
-                }));
-            }
+        let measure = Observe::due(self.observe.response_every, index) || want_fields;
+        // `pcg` solves the response after the LCP, at the same positions, on the factor the
+        // LCP leaves: often fresh (the LCP refactorises at most collisions) and bordered for
+        // this very pattern, so that the response's CG ends in a few iterations where before
+        // the LCP it iterated on the older factor. A direct policy's LCP starts on the
+        // response's factor (that of the same matrix), so there it comes first.
+        let after = self.lin.policy() == SolverPolicy::Pcg;
+        let mut response = None;
+        if measure && !after {
+            response = Some(self.response(&cand, at, v_coll, &f0, want_fields));
         }
         // the real post-collision state
-        self.solve_lcp(cand, f0, all)?;
+        self.solve_lcp(cand.clone(), f0.clone(), all)?;
         if !self.is_contact((i, k)) {
             self.settle()?;
             return Ok(false);
         }
+        if measure && after {
+            response = Some(self.response(&cand, at, v_coll, &f0, want_fields));
+        }
+        let nan = Response { f_coll: f64::NAN, omega_v: f64::NAN, omega_c: f64::NAN, delta_sigma: f64::NAN, singular: false, fields: None };
+        let Response { f_coll, omega_v, omega_c, delta_sigma, singular, fields } = response.unwrap_or(nan);
         let opened: Vec<(u32, u32, f64)> = before
             .iter()
             .filter(|(p, _)| !self.is_contact(*p))
@@ -234,4 +252,14 @@ where
         });
         Ok(true)
     }
+}
+
+/// A collision's linear response (NaN where it is singular) and its fields.
+struct Response {
+    f_coll: f64,
+    omega_v: f64,
+    omega_c: f64,
+    delta_sigma: f64,
+    singular: bool,
+    fields: Option<Box<Fields>>,
 }
