@@ -1504,6 +1504,45 @@ mod tests {
         }
     }
 
+    #[test]
+    fn an_aside_solve_iterates_only_on_a_factor_a_border_makes_exact() {
+        // the ring of `stale_ring`, its latest factor with contacts opened: an aside solve of
+        // the whole network iterates on it when a border covers the difference (two opened),
+        // and factorises at once when it does not (26 opened: more than BORDER_MAX); both give
+        // the direct solution and leave the cache as it was
+        let pairs: Vec<(u32, u32)> = (0..31u32).flat_map(|i| [(i, (i + 1) % 31), (i, (i + 5) % 31)]).filter(|&(i, k)| k == (i + 1) % 31 || i % 2 == 0).map(|(a, b)| (a.min(b), a.max(b))).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+        let m = pairs.len();
+        let normals: Vec<f64> = (0..m).flat_map(|c| { let t = 0.7 * c as f64; [t.cos(), t.sin()] }).collect();
+        let all = vec![true; m];
+        let b: Vec<f64> = (0..m).map(|c| 1.0 + (c as f64).cos()).collect();
+        let mut direct = NMatrix::new(&pairs, 31);
+        direct.factor(&normals, 2, &all, 1e-12);
+        let mut want = b.clone();
+        direct.solve_in_place(&mut want);
+        for opened in [2, BORDER_MAX + 2] {
+            assert!(opened < m);
+            let mask: Vec<bool> = (0..m).map(|c| c % (m / opened) != 0 || c / (m / opened) >= opened).collect();
+            assert_eq!(mask.iter().filter(|&&a| !a).count(), opened);
+            let mut lin = Factors::new(SolverPolicy::Pcg, false);
+            let j = lin.matrix(&pairs, &mask, &normals, 2, 1, 1e-12, 31);
+            lin.solve_exact(j, &mut vec![0.0; m]);
+            let before = lin.counts;
+            let mut a = NMatrix::new(&pairs, 31);
+            a.assemble(&normals, 2, &all, 1e-12);
+            let mut x = b.clone();
+            lin.solve_aside(&mut a, &mut x, Tol::REL);
+            let (numeric, iterations) = (lin.counts.numeric - before.numeric, lin.counts.pcg_iterations - before.pcg_iterations);
+            if opened <= BORDER_MAX {
+                assert!(numeric == 0 && iterations >= 1, "{opened} opened: {:?}", lin.counts);
+            } else {
+                assert!(numeric == 1 && iterations == 0, "{opened} opened: {:?}", lin.counts);
+            }
+            assert!(x.iter().zip(&want).all(|(x, w)| (x - w).abs() < 1e-9 * w.abs().max(1.0)), "{opened} opened");
+            assert_eq!(lin.latest(), Some(j));
+            assert_eq!(lin.entries[j].m.factor_mask.as_deref(), Some(&mask[..]));
+        }
+    }
+
     /// A ring of 31 disks with chords (fewer contacts than degrees of freedom: N regular), and
     /// two factors of it at other normals: the stale preconditioner, and the matrix (factored
     /// too, for a direct solve to compare with).
