@@ -175,10 +175,8 @@ where
                 offset: self.bx.offset,
             })
         });
-        if singular {
-            return Response { f_coll: f64::NAN, omega_v: f64::NAN, omega_c: f64::NAN, delta_sigma: f64::NAN, singular, fields };
-        }
-        Response { f_coll, omega_v, omega_c, delta_sigma, singular, fields }
+        let finite = |v: f64| if singular { f64::NAN } else { v };
+        Response { f_coll: finite(f_coll), omega_v: finite(omega_v), omega_c: finite(omega_c), delta_sigma: finite(delta_sigma), singular, fields }
     }
 
     /// Resolves the collision of the pair (i, k) arriving at relative radial velocity `v_coll`.
@@ -221,8 +219,8 @@ where
         if measure && after {
             response = Some(self.response(&cand, at, v_coll, &f0, want_fields));
         }
-        let nan = Response { f_coll: f64::NAN, omega_v: f64::NAN, omega_c: f64::NAN, delta_sigma: f64::NAN, singular: false, fields: None };
-        let Response { f_coll, omega_v, omega_c, delta_sigma, singular, fields } = response.unwrap_or(nan);
+        let unmeasured = Response { f_coll: f64::NAN, omega_v: f64::NAN, omega_c: f64::NAN, delta_sigma: f64::NAN, singular: false, fields: None };
+        let Response { f_coll, omega_v, omega_c, delta_sigma, singular, fields } = response.unwrap_or(unmeasured);
         let opened: Vec<(u32, u32, f64)> = before
             .iter()
             .filter(|(p, _)| !self.is_contact(*p))
