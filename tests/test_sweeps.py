@@ -450,6 +450,23 @@ def test_ladder_stride_runs_chains_side_by_side():
         asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0]}, ladder_stride=2)
 
 
+def test_the_longest_ladder_left_goes_first():
+    # seed 1 has its top pressure left, seed 2 its top two, seed 3 its whole ladder: with two
+    # workers, one climbs seed 3's ladder while the other finishes seeds 1 and 2 beside it
+    from asm_rs.sweeps import _longest_ladders_first
+    ps = [10.0, 30.0, 100.0, 300.0, 1000.0]
+    sw = asm_rs.Sweep.build(TEMPLATE, {"seed": [1, 2, 3], "p": ps}, ladder="p")
+    todo = [r for r in sw.runs() if r.partition[0][1] == 3 or r.partition[1][1] >= {1: 1000.0, 2: 300.0}[r.partition[0][1]]]
+    order = [r.path for r in _longest_ladders_first(todo)]
+    assert order == ["seed=3/p=10.0", "seed=3/p=30.0", "seed=3/p=100.0", "seed=2/p=300.0", "seed=3/p=300.0",
+                     "seed=1/p=1000.0", "seed=2/p=1000.0", "seed=3/p=1000.0"]
+    # side by side chains (ladder_stride) count their own runs; a sweep without a ladder keeps its order
+    sw = asm_rs.Sweep.build(TEMPLATE, {"p": ps, "seed": [1]}, ladder="p", ladder_stride=2)
+    assert [r.path for r in _longest_ladders_first(sw.runs())][:2] == ["p=10.0/seed=1", "p=30.0/seed=1"]
+    sw = asm_rs.Sweep.build(TEMPLATE, {"seed": [1, 2], "p": ps})
+    assert _longest_ladders_first(sw.runs()) == sw.runs()
+
+
 def test_along_sets_a_field_for_each_value_of_a_parameter(tmp_path):
     """[along.p] gives each pressure its own value of a field (not a product of runs), reads
     back from the sweep's TOML, and names what is wrong with a bad one. A run that has not
