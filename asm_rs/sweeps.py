@@ -515,7 +515,7 @@ def _drive(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[Run],
     """Submits each run once its predecessor on a ladder (if any) is done, and collects them.
     A local worker process that dies breaks the pool: it is restarted and the runs it held
     resume from their checkpoints (at most once per run, and twice more)."""
-    pending = {r.path: r for r in _longest_ladders_first(todo)}
+    pending = {r.path: r for r in _in_order(out, todo)}
     flying: dict[Any, Run] = {}
     try:
         _drive_loop(backend, out, runs, todo, results, bar, pending, flying)
@@ -533,9 +533,11 @@ def _drive(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[Run],
     _write_summary(out, runs, results)
 
 
-def _longest_ladders_first(todo: list[Run]) -> list[Run]:
-    """The runs to do, those with the most runs still to do after them on their ladder first
-    (the sweep's wall time is that of its longest chain), in their given order otherwise."""
+def _in_order(out: Path, todo: list[Run]) -> list[Run]:
+    """The runs to do in the order they start: those begun before first (a sweep stopped
+    halfway finishes what it spent on), then those with the most runs still to do after them
+    on their ladder (the sweep's wall time is that of its longest chain), in their given
+    order otherwise."""
     after = {r.path: r.after for r in todo}
     below = dict.fromkeys(after, 1)
     for path in after:  # a run adds itself to every run it starts from, directly or not
@@ -543,7 +545,7 @@ def _longest_ladders_first(todo: list[Run]) -> list[Run]:
         while prev in below:
             below[prev] += 1
             prev = after[prev]
-    return sorted(todo, key=lambda r: -below[r.path])
+    return sorted(todo, key=lambda r: (not _started(out / "runs" / r.path), -below[r.path]))
 
 
 def _drive_loop(backend: _Local | _Dask, out: Path, runs: list[Run], todo: list[Run], results: dict[str, dict[str, Any]],

@@ -387,7 +387,7 @@ def test_sweep_file_round_trip(tmp_path):
         asm_rs.Sweep.from_dict({**d, "set": {"run.strain": -1.0}})
 
 
-@pytest.mark.parametrize("name, n_runs", [("quick_2d", 6), ("seed_3d", 5), ("seed_3d_stationary", 15),
+@pytest.mark.parametrize("name, n_runs", [("quick_2d", 6), ("seed_3d", 5), ("seed_3d_stationary", 20),
                                           ("seed_3d_stationary_n500", 30), ("finite_size_3d", 6)])
 def test_example_sweeps_load(name, n_runs):
     root = os.path.join(os.path.dirname(__file__), "..", "examples", "sweeps")
@@ -450,21 +450,25 @@ def test_ladder_stride_runs_chains_side_by_side():
         asm_rs.Sweep.build(TEMPLATE, {"p": [10.0, 30.0]}, ladder_stride=2)
 
 
-def test_the_longest_ladder_left_goes_first():
+def test_begun_runs_then_the_longest_ladders_left_go_first(tmp_path):
     # seed 1 has its top pressure left, seed 2 its top two, seed 3 its whole ladder: with two
     # workers, one climbs seed 3's ladder while the other finishes seeds 1 and 2 beside it
-    from asm_rs.sweeps import _longest_ladders_first
+    from asm_rs.sweeps import _in_order
     ps = [10.0, 30.0, 100.0, 300.0, 1000.0]
     sw = asm_rs.Sweep.build(TEMPLATE, {"seed": [1, 2, 3], "p": ps}, ladder="p")
     todo = [r for r in sw.runs() if r.partition[0][1] == 3 or r.partition[1][1] >= {1: 1000.0, 2: 300.0}[r.partition[0][1]]]
-    order = [r.path for r in _longest_ladders_first(todo)]
+    order = [r.path for r in _in_order(tmp_path, todo)]
     assert order == ["seed=3/p=10.0", "seed=3/p=30.0", "seed=3/p=100.0", "seed=2/p=300.0", "seed=3/p=300.0",
                      "seed=1/p=1000.0", "seed=2/p=1000.0", "seed=3/p=1000.0"]
+    # a run with a state to resume from goes before them all
+    (tmp_path / "runs" / "seed=1/p=1000.0").mkdir(parents=True)
+    (tmp_path / "runs" / "seed=1/p=1000.0" / "equilibration.npz").write_bytes(b"")
+    assert [r.path for r in _in_order(tmp_path, todo)][:2] == ["seed=1/p=1000.0", "seed=3/p=10.0"]
     # side by side chains (ladder_stride) count their own runs; a sweep without a ladder keeps its order
     sw = asm_rs.Sweep.build(TEMPLATE, {"p": ps, "seed": [1]}, ladder="p", ladder_stride=2)
-    assert [r.path for r in _longest_ladders_first(sw.runs())][:2] == ["p=10.0/seed=1", "p=30.0/seed=1"]
+    assert [r.path for r in _in_order(tmp_path / "new", sw.runs())][:2] == ["p=10.0/seed=1", "p=30.0/seed=1"]
     sw = asm_rs.Sweep.build(TEMPLATE, {"seed": [1, 2], "p": ps})
-    assert _longest_ladders_first(sw.runs()) == sw.runs()
+    assert _in_order(tmp_path / "new", sw.runs()) == sw.runs()
 
 
 def test_along_sets_a_field_for_each_value_of_a_parameter(tmp_path):
