@@ -154,6 +154,9 @@ def figure(t: pl.DataFrame, path: Path) -> None:
             err = part[f"{q}_sem"] if q != "theta" else [part["theta"] - part["theta_low"], part["theta_high"] - part["theta"]]
             ax.errorbar(part["n"], part[q], yerr=err, marker="o", capsize=2, label=f"p = {p:g}")
         ax.set_xscale("log")
+        ns = sorted(t["n"].unique().to_list())
+        ax.set_xticks(ns, [str(n) for n in ns])  # the sizes run, not the log axis' minor ticks
+        ax.minorticks_off()
         if q != "theta":
             ax.set_yscale("log")
         ax.set_xlabel("N")
