@@ -16,6 +16,7 @@ import numpy as np
 import polars as pl
 
 import asm_rs
+import asm_rs.analysis as an
 
 
 def quick_reclosings(co: pl.DataFrame, within: int = 10) -> np.ndarray:
@@ -58,9 +59,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     t = pl.DataFrame(rows)
     print(f"\n{args.dim}D, N = {args.n}, p = {args.pressure:g}, {args.strain:g} strain a run\n")
-    print("| " + " | ".join(t.columns) + " |\n|" + "---|" * t.width)
-    for r in t.iter_rows():
-        print("| " + " | ".join(str(x) for x in r) + " |")
+    print(an.to_markdown(t.to_arrow(), digits=4))
 
 
 if __name__ == "__main__":

@@ -145,6 +145,7 @@ def figure(t: pl.DataFrame, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     labels = {"delta_z": "δz", "omega_c": "Ω_c", "omega_c_typical": "exp⟨ln Ω_c⟩", "omega_v": "Ω_v", "f_coll": "f_coll", "rms_vna": "V_na", "theta": "θ"}
+    ns = sorted(t["n"].unique().to_list())
     fig, axes = plt.subplots(1, len(labels), figsize=(3.2 * len(labels), 3.0), constrained_layout=True)
     for ax, (q, name) in zip(axes, labels.items()):
         for (p,), part in t.sort("n").group_by(["p"], maintain_order=True):
@@ -154,7 +155,6 @@ def figure(t: pl.DataFrame, path: Path) -> None:
             err = part[f"{q}_sem"] if q != "theta" else [part["theta"] - part["theta_low"], part["theta_high"] - part["theta"]]
             ax.errorbar(part["n"], part[q], yerr=err, marker="o", capsize=2, label=f"p = {p:g}")
         ax.set_xscale("log")
-        ns = sorted(t["n"].unique().to_list())
         ax.set_xticks(ns, [str(n) for n in ns])  # the sizes run, not the log axis' minor ticks
         ax.minorticks_off()
         if q != "theta":
