@@ -17,7 +17,8 @@
   its first and last fifth (averaged over the seeds at each pressure), and the main
   exponents fitted on the whole runs, their last half and their last fifth (10 strain blocks
   of each run's window; the bootstrap resamples seeds and blocks). A stationary run gives
-  the same numbers in each.
+  the same numbers in each. Beside them, the fit window in p: the same fits without the
+  lowest pressure and without the highest.
 - **Correlation strains over the recorded windows**: each quantity of the stationarity
   test's integrated autocorrelation strain, also in units of 5/p (the test's first window).
 - **Bucklers**: θ with the contacts of network particles that have exactly D + 1 contacts
@@ -108,6 +109,7 @@ WINDOW_FITS = {
     "delta_z ~ p": ("timeseries", "pressure", "delta_z"),
     "delta_z_raw ~ p": ("timeseries", "pressure", "delta_z_raw"),
     "omega_c ~ delta_z": ("collisions", "delta_z", "omega_c"),
+    "omega_v ~ delta_z": ("collisions", "delta_z", "omega_v"),
     "omega_c ~ p": ("collisions", "pressure", "omega_c"),
     "f_coll ~ p": ("collisions", "pressure", "f_coll"),
     "rms_vna ~ p": ("collisions", "pressure", "rms_vna"),
@@ -162,8 +164,15 @@ def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
     fits: dict[str, list[object]] = {"quantity": list(WINDOW_FITS)}
     clusters = [k for k in runs if k != "p"]
     units = [*clusters, "block"]
-    for label, frac in (("whole run", 1.0), ("last half", 0.5), ("last fifth", 1 / FIFTH)):
+    pressures = sorted(ts["p"].unique())
+    windows = [("whole run", 1.0, None), ("last half", 0.5, None), ("last fifth", 1 / FIFTH, None)]
+    if len(pressures) >= 4:  # the fit window in p: without the lowest pressure, without the highest
+        windows += [(f"p ≥ {pressures[1]:g}", 1.0, pl.col("p") > pressures[0]),
+                    (f"p ≤ {pressures[-2]:g}", 1.0, pl.col("p") < pressures[-1])]
+    for label, frac, keep in windows:
         data = {"timeseries": _tails(ts, frac, runs), "collisions": _tails(coll, frac, runs)}
+        if keep is not None:
+            data = {k: v.filter(keep) for k, v in data.items()}
         fits[label] = [
             _interval(an.fit_vs(data[table], x, y, by="p", blocks=units, clusters=clusters or None).fit.to_pylist()[0])
             for table, x, y in WINDOW_FITS.values()
@@ -243,7 +252,7 @@ def main() -> None:
         + an.to_markdown(local_exponents(per_p))
         + "\nDrift over the recorded run, first fifth → last fifth:\n\n"
         + an.to_markdown(drifts, digits=4)
-        + "\nThe main exponents over the later part of each run:\n\n"
+        + "\nThe main exponents over the later part of each run, and without the lowest or the highest pressure:\n\n"
         + an.to_markdown(window_fits)
         + "\nIntegrated autocorrelation strains over the recorded windows (mean over the runs;"
         " `_in_5/p`: in units of the stationarity test's first window, 5/p; `passed`: runs whose"

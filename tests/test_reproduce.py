@@ -133,6 +133,12 @@ def test_seed_checks_agree_with_the_reproduction(quick, tmp_path):
         whole = float(row["whole run"].split(" ")[0])
         assert whole == pytest.approx(ex.filter(pl.col("quantity") == row["quantity"])["measured"][0], abs=6e-4), row
     per_p = pl.read_parquet(out / "analysis" / "per_pressure.parquet")
+    # the fit window in p: the same fit over the per-pressure means of all but the lowest pressure
+    row = fits.to_pylist()[0]
+    assert row["quantity"] == "delta_z ~ p" and sorted(per_p["p"])[1] == 30
+    upper = per_p.filter(pl.col("p") > per_p["p"].min())
+    slope = np.polyfit(np.log(upper["p"].to_numpy()), np.log(upper["delta_z"].to_numpy()), 1)[0]
+    assert float(row["p ≥ 30"].split(" ")[0]) == pytest.approx(slope, abs=6e-4)
     local = checks.local_exponents(per_p).to_pylist()[0]
     assert local["quantity"] == "delta_z ~ p"
     slope = np.log(per_p["delta_z"][1] / per_p["delta_z"][0]) / np.log(3.0)
