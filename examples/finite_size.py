@@ -20,10 +20,11 @@ replaces them). Per N and pressure:
 - Ω_c/N, the share of collisions whose Ω_c exceeds N (``omega_c_beyond_n``), and for each
   quantity its distance from the largest N's value in combined standard errors. The seed
   predicts Ω_c ~ 1/δz in the bulk; a ``regime`` of ``finite size`` marks a pressure where
-  Ω_c at this N falls short of the largest N's by more than 3 of them (the response is cut
-  off by the box), or where more than 1 % of the collisions have Ω_c > N (a response
-  larger than the system), ``bulk`` where neither holds (the largest N: only the second
-  applies).
+  Ω_c at this N is off the largest N's by more than 3 of them and more than 10 %, either
+  way (short of it: the response cut off by the box; above it: a tail of large responses
+  that the smaller box makes, as in the seed's 3D system), or where more than 1 % of the
+  collisions have Ω_c > N (a response larger than the system), ``bulk`` where neither holds
+  (the largest N: only the second applies).
 
 Writes ``OUT.csv``, ``OUT.md`` and ``OUT.png`` (each quantity against N, one line per p).
 """
@@ -42,8 +43,10 @@ from asm_rs.reproduce import analyse, last_snapshots, network
 from asm_rs.sweeps import Sweep
 
 QUANTITIES = ("delta_z", "omega_c", "omega_c_typical", "omega_v", "f_coll", "rms_vna")
-#: Ω_c short of the largest N's by more than this many combined standard errors: finite size
+#: Ω_c off the largest N's by more than this many combined standard errors ...
 CUT_OFF = 3.0
+#: ... and by more than this fraction of it, either way: finite size
+RELATIVE = 0.10
 #: or more than this share of the collisions with Ω_c > N
 BEYOND_N = 0.01
 
@@ -110,7 +113,8 @@ def finite_size(sources: list[str]) -> pl.DataFrame:
             for q in QUANTITIES]
     t = t.with_columns(*dist, omega_c_over_n=pl.col("omega_c") / pl.col("n"))
     largest = pl.col("n") == pl.col("n").max().over("p")
-    cut = (pl.col("omega_c_vs_largest") < -CUT_OFF) & ~largest
+    off = (pl.col("omega_c_vs_largest").abs() > CUT_OFF) & ((pl.col("omega_c") / pl.col("omega_c_ref") - 1).abs() > RELATIVE)
+    cut = off & ~largest
     finite = cut.fill_null(False) | (pl.col("omega_c_beyond_n") > BEYOND_N).fill_null(False)
     t = t.with_columns(regime=pl.when(finite).then(pl.lit("finite size")).otherwise(pl.lit("bulk")), largest=largest)
     first = ["n", "p", "seeds", "stationary", "regime", "largest", "omega_c_over_n", "omega_c_beyond_n", "omega_c_tail_index"]

@@ -210,6 +210,17 @@ def test_finite_size_table_of_a_reproduction(quick, tmp_path):
     assert small["omega_c_beyond_n"].to_list() == beyond.to_list() and beyond[0] < 0.01 < beyond[-1]
     assert small["regime"].to_list() == ["finite size" if b > 0.01 else "bulk" for b in beyond]
     assert not small["largest"].any() and t.filter(pl.col("n") == 256)["largest"].all()
+    # against a larger N whose Ω_c is a third (this N's 3x as large, as a tail of large
+    # responses makes it), Ω_c off by more than 3 SE is finite size; against 1.05x, never
+    # (5 % off): the share beyond N decides alone
+    for factor in (1 / 3, 1.05):
+        per_p.with_columns(pl.col("omega_c") * factor).write_csv(tmp_path / "scaled.csv")
+        s = fs.finite_size([str(out), f"256={tmp_path / 'scaled.csv'}"]).filter(pl.col("n") == 128).sort("p")
+        off = s["omega_c_vs_largest"].abs() > 3
+        if factor < 1:
+            assert (off & (s["omega_c_beyond_n"] <= 0.01)).any()
+        want = [(o and factor < 1) or b > 0.01 for o, b in zip(off, s["omega_c_beyond_n"])]
+        assert s["regime"].to_list() == ["finite size" if w else "bulk" for w in want], factor
     ex = pl.read_csv(out / "analysis" / "exponents.csv").filter(pl.col("quantity") == "theta")
     assert small["theta"][-1] == pytest.approx(ex["measured"][0], rel=1e-12)
     assert small["seeds"].to_list() == per_p.sort("p")["seeds"].to_list()
