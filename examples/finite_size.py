@@ -113,8 +113,7 @@ def finite_size(sources: list[str]) -> pl.DataFrame:
             for q in QUANTITIES]
     t = t.with_columns(*dist, omega_c_over_n=pl.col("omega_c") / pl.col("n"))
     largest = pl.col("n") == pl.col("n").max().over("p")
-    off = (pl.col("omega_c_vs_largest").abs() > CUT_OFF) & ((pl.col("omega_c") / pl.col("omega_c_ref") - 1).abs() > RELATIVE)
-    cut = off & ~largest
+    cut = (pl.col("omega_c_vs_largest").abs() > CUT_OFF) & ((pl.col("omega_c") / pl.col("omega_c_ref") - 1).abs() > RELATIVE) & ~largest
     finite = cut.fill_null(False) | (pl.col("omega_c_beyond_n") > BEYOND_N).fill_null(False)
     t = t.with_columns(regime=pl.when(finite).then(pl.lit("finite size")).otherwise(pl.lit("bulk")), largest=largest)
     first = ["n", "p", "seeds", "stationary", "regime", "largest", "omega_c_over_n", "omega_c_beyond_n", "omega_c_tail_index"]

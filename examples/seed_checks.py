@@ -169,8 +169,9 @@ def drift(out: Path, dim: int) -> tuple[pa.Table, pa.Table]:
     if len(pressures) >= 4:  # the fit window in p: without the lowest pressure, without the highest
         windows += [(f"p ≥ {pressures[1]:g}", 1.0, pl.col("p") > pressures[0]),
                     (f"p ≤ {pressures[-2]:g}", 1.0, pl.col("p") < pressures[-1])]
+    parts = {frac: {"timeseries": _tails(ts, frac, runs), "collisions": _tails(coll, frac, runs)} for _, frac, _ in windows}
     for label, frac, keep in windows:
-        data = {"timeseries": _tails(ts, frac, runs), "collisions": _tails(coll, frac, runs)}
+        data = parts[frac]
         if keep is not None:
             data = {k: v.filter(keep) for k, v in data.items()}
         fits[label] = [
